@@ -1,0 +1,689 @@
+"""GelSight image model: configuration, numpy/OpenCV renderer and image helpers.
+
+This module has no Drake dependency: it turns contact patches already expressed in the pad
+sensing frame S (see :class:`PadContact`) into one :class:`GelSightFrame` (tactile image,
+pressure map, marker displacements, contact wrench). :mod:`mulsa_drake.sensors.gelsight`
+wraps it in a Drake ``LeafSystem``. The physics is documented in ``docs/gelsight.md``.
+
+Grid convention (all images): the camera looks at the gel from behind, along +z_S. Pixel
+(row r, column c) has its centre at ``x_S = (c + 0.5 - W/2) * pixel_size``,
+``y_S = (r + 0.5 - H/2) * pixel_size``: columns run along +x_S, rows along +y_S, and the image
+centre is the sensing-frame origin So.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+__all__ = [
+    "GelSightConfig",
+    "GelSightFrame",
+    "GelSightRenderer",
+    "PadContact",
+    "pressure_heatmap",
+    "rasterize_linear",
+    "tactile_difference_image",
+    "write_png",
+]
+
+_INDENTATION_SOURCES = ("pressure", "geometric")
+_PRESSURE_NORMALIZATIONS = ("solver_force", "field")
+_STAMP_Q = 4  # sub-pixel quantisation of marker dot positions (1/4 pixel)
+
+
+def _fail(name: str, value, allowed: str):
+    raise ValueError(f"GelSightConfig.{name} = {value!r} is invalid: {allowed}")
+
+
+@dataclass
+class GelSightConfig:
+    """Parameters of one GelSight pad sensor. Units are in the field names; defaults model a
+    GelSight-style sensor (paper: 400 x 300 at 30 Hz) on a 24 x 18 mm, 3 mm thick pad."""
+
+    image_width: int = 400
+    """Tactile image width W in pixels (columns run along +x of the sensing frame)."""
+    image_height: int = 300
+    """Tactile image height H in pixels (rows run along +y of the sensing frame)."""
+    update_rate_hz: float = 30.0
+    """Sampling rate of all outputs (periodic update); never per physics step."""
+    pixel_size_mm: float = 0.06
+    """Edge of one image pixel on the gel, mm. Default: 400 x 300 px cover 24 x 18 mm."""
+    internal_scale: int = 4
+    """Rasterisation / shading run on a grid `internal_scale` times coarser than the image and
+    are upsampled bilinearly. Must divide image_width and image_height; 1 = full resolution."""
+    gel_modulus_pa: float = 3.0e5
+    """Young's modulus E of the elastomer, Pa (soft silicone 1e5..1e6)."""
+    gel_thickness_m: float = 3.0e-3
+    """Elastomer thickness H, m (GelSight gels are 2..4 mm). Elastic foundation: delta = p H / E."""
+    poisson_ratio: float = 0.48
+    """Poisson ratio nu of the gel (silicone is nearly incompressible); G = E / (2 (1 + nu))."""
+    friction_coefficient: float = 1.0
+    """Gel/object friction mu limiting the reconstructed shear traction, |tau| <= mu p."""
+    indentation_source: str = "pressure"
+    """'pressure': delta = p H / E (elastic foundation, default); 'geometric': delta = depth of
+    the contact surface below the undeformed gel surface (-z_S of the surface)."""
+    pressure_normalization: str = "solver_force"
+    """'solver_force': scale each patch's hydroelastic pressure field so that its integral over
+    the patch equals the normal force the contact solver applied (Drake's SAP model does not
+    make the two agree; see docs/gelsight.md); 'field': use the reported field as is."""
+    blur_sigma_mm: float = 0.6
+    """Gaussian spreading of the elastomer applied to indentation and shear fields, mm."""
+    light_azimuths_deg: tuple[float, ...] = (90.0, 210.0, 330.0)
+    """Azimuth of each light about +z_S, measured from +x_S towards +y_S, degrees."""
+    light_elevation_deg: float = 30.0
+    """Elevation of the lights above the gel plane (grazing illumination), degrees, (0, 90)."""
+    light_colors: tuple[tuple[float, float, float], ...] = (
+        (1.0, 0.0, 0.0),
+        (0.0, 1.0, 0.0),
+        (0.0, 0.0, 1.0),
+    )
+    """RGB colour (each component in [0, 1]) of each light, same order as the azimuths."""
+    light_gain: float = 150.0
+    """Image levels (0..255) per unit change of cos(incidence) of a light (Lambertian)."""
+    noise_sigma: float = 7.0 / 255.0
+    """Standard deviation of additive Gaussian pixel noise, as a fraction of full scale."""
+    noise_bank_size: int = 4
+    """Number of precomputed noise fields (each frame uses a seeded random window of one)."""
+    marker_rows: int = 10
+    """Marker grid rows (along y_S)."""
+    marker_cols: int = 14
+    """Marker grid columns (along x_S)."""
+    marker_radius_mm: float = 0.25
+    """Radius of a drawn marker dot, mm."""
+    marker_darkness: float = 0.75
+    """Fraction of light a marker dot absorbs, [0, 1]."""
+    draw_markers: bool = True
+    """Draw the markers as dark dots (turn off if the background image already has them)."""
+    point_contact_radius_mm: float = 1.0
+    """Gaussian radius (sigma) used to spread a point-contact (non-hydroelastic) force, mm."""
+    seed: int = 0
+    """Seed of the sensor noise; images are a deterministic function of (seed, sample index)."""
+    background_image: str | None = None
+    """Optional path to a no-contact RGB image (resized to W x H); default: synthetic."""
+
+    def __post_init__(self):
+        self.validate()
+
+    def validate(self) -> None:
+        """Raises ValueError naming the first bad value and the allowed range."""
+        for name in ("image_width", "image_height", "internal_scale", "marker_rows",
+                     "marker_cols", "noise_bank_size"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+                _fail(name, v, "must be an integer >= 1")
+        s = self.internal_scale
+        if self.image_width % s or self.image_height % s:
+            _fail("internal_scale", s, f"must divide image_width={self.image_width} and "
+                  f"image_height={self.image_height}")
+
+        def positive(name, hi=math.inf, note=""):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and 0 < v <= hi):
+                _fail(name, v, f"must be a finite number in (0, {hi}]{note}")
+
+        positive("update_rate_hz", 1e4, " Hz")
+        positive("pixel_size_mm", 10.0, " mm")
+        positive("gel_modulus_pa", 1e9, " Pa (soft silicone gel: 1e5..1e6)")
+        positive("gel_thickness_m", 0.05, " m (GelSight gels: 2e-3..4e-3)")
+        positive("light_gain", 1e4)
+        positive("marker_radius_mm", 5.0, " mm")
+        positive("point_contact_radius_mm", 20.0, " mm")
+        v = self.poisson_ratio
+        if not (isinstance(v, (int, float)) and -1.0 < v < 0.5):
+            _fail("poisson_ratio", v, "must be in (-1, 0.5)")
+        for name, hi in (("friction_coefficient", 10.0), ("blur_sigma_mm", 10.0),
+                         ("noise_sigma", 1.0), ("marker_darkness", 1.0)):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and 0 <= v <= hi):
+                _fail(name, v, f"must be a finite number in [0, {hi}]")
+        if self.indentation_source not in _INDENTATION_SOURCES:
+            _fail("indentation_source", self.indentation_source,
+                  f"must be one of {_INDENTATION_SOURCES}")
+        if self.pressure_normalization not in _PRESSURE_NORMALIZATIONS:
+            _fail("pressure_normalization", self.pressure_normalization,
+                  f"must be one of {_PRESSURE_NORMALIZATIONS}")
+        e = self.light_elevation_deg
+        if not (isinstance(e, (int, float)) and 0 < e < 90):
+            _fail("light_elevation_deg", e, "must be in (0, 90) degrees")
+        az, col = tuple(self.light_azimuths_deg), tuple(self.light_colors)
+        if not 1 <= len(az) <= 4:
+            _fail("light_azimuths_deg", az, "must list 1 to 4 lights")
+        if len(az) != len(col):
+            _fail("light_colors", col, f"must have one RGB triple per azimuth ({len(az)} azimuths)")
+        for c in col:
+            if len(c) != 3 or not all(0.0 <= float(x) <= 1.0 for x in c):
+                _fail("light_colors", col, "each colour must be 3 values in [0, 1]")
+        if not isinstance(self.seed, (int, np.integer)) or isinstance(self.seed, bool) \
+                or self.seed < 0:
+            _fail("seed", self.seed, "must be an integer >= 0")
+
+    @property
+    def shear_modulus_pa(self) -> float:
+        """G = E / (2 (1 + nu))."""
+        return self.gel_modulus_pa / (2.0 * (1.0 + self.poisson_ratio))
+
+    @property
+    def field_of_view_mm(self) -> tuple[float, float]:
+        """(width along x_S, height along y_S) of the imaged gel area, mm."""
+        return (self.image_width * self.pixel_size_mm, self.image_height * self.pixel_size_mm)
+
+
+@dataclass
+class PadContact:
+    """One contact patch on the pad, expressed in the sensing frame S (SI units).
+
+    Hydroelastic patches carry a triangulated contact surface with a piecewise-linear pressure
+    field; point contacts (fallback) carry only the force and the contact point.
+    """
+
+    F_So_S: np.ndarray
+    """Spatial force on the pad at So, expressed in S: [torque (N m, 3); force (N, 3)]."""
+    vertices_S: np.ndarray | None = None
+    """(n, 3) contact-surface vertices p_SV, m."""
+    pressures: np.ndarray | None = None
+    """(n,) pressure at the vertices, Pa."""
+    triangles: np.ndarray | None = None
+    """(m, 3) vertex indices of the surface triangles."""
+    p_SC: np.ndarray | None = None
+    """Point-contact point (3,), m; only for point contacts."""
+
+    @property
+    def is_point(self) -> bool:
+        return self.vertices_S is None
+
+
+class _Immutable:
+    """Frames are shared between Drake state copies; never mutated after construction."""
+
+    def __deepcopy__(self, memo):
+        return self
+
+    def __copy__(self):
+        return self
+
+
+@dataclass(frozen=True, eq=False)
+class GelSightFrame(_Immutable):
+    """One sample of the sensor (what the output ports expose). Arrays are read-only."""
+
+    image: np.ndarray
+    """(H, W, 3) uint8 RGB tactile image."""
+    pressure: np.ndarray
+    """(H, W) float32 contact pressure, Pa, on the image grid."""
+    markers: np.ndarray
+    """(rows, cols, 3) float64 marker displacement [u_x, u_y, u_z] in S, mm (u_z < 0: in)."""
+    wrench: np.ndarray
+    """(6,) net spatial force on the pad at So in S: [torque (N m); force (N)]."""
+    sample_index: int = -1
+    time: float = float("nan")
+    num_contacts: int = 0
+    pressure_force_n: float = 0.0
+    """Integral of the pressure map over the image, N."""
+    max_indentation_mm: float = 0.0
+    """Peak (unblurred) indentation used for shading, mm."""
+    indentation_ratio: float = float("nan")
+    """Cross-check: sum(p H / E) / sum(geometric depth) over pressed surface vertices."""
+    field_force_ratio: float = float("nan")
+    """Integral of the reported hydroelastic pressure field / solver normal force (all patches)."""
+
+
+def _splitmix64(x: int) -> int:
+    x = (x + 0x9E3779B97F4A7C15) & 0xFFFFFFFFFFFFFFFF
+    x = ((x ^ (x >> 30)) * 0xBF58476D1CE4E5B9) & 0xFFFFFFFFFFFFFFFF
+    x = ((x ^ (x >> 27)) * 0x94D049BB133111EB) & 0xFFFFFFFFFFFFFFFF
+    return x ^ (x >> 31)
+
+
+def rasterize_linear(xy_px: np.ndarray, values: np.ndarray, shape: tuple[int, int],
+                     out: np.ndarray | None = None) -> np.ndarray:
+    """Samples piecewise-linear fields on triangles at pixel centres (vectorised scanline).
+
+    Args:
+      xy_px: (T, 3, 2) triangle corners in pixel coordinates (pixel (r, c) centre at (c, r)).
+      values: (T, 3, K) field values at the corners.
+      shape: (rows, cols) of the grid.
+      out: optional (K, rows, cols) float array to write into (pixels outside all triangles
+        keep their value); a zero array is made if None.
+    Returns (K, rows, cols). Every pixel centre inside (or on the edge of) a triangle gets the
+    triangle's linear interpolant. Within one non-overlapping surface a pixel on a shared edge
+    gets the same (continuous) value from both sides: assignment, no double counting.
+
+    Work is proportional to the covered pixels: each triangle is cut into row spans.
+    """
+    rows, cols = shape
+    k_fields = values.shape[2]
+    if out is None:
+        out = np.zeros((k_fields, rows, cols), dtype=np.float32)
+    if len(xy_px) == 0:
+        return out
+    X, Y = xy_px[:, :, 0], xy_px[:, :, 1]
+    ymin = np.minimum(np.minimum(Y[:, 0], Y[:, 1]), Y[:, 2])
+    ymax = np.maximum(np.maximum(Y[:, 0], Y[:, 1]), Y[:, 2])
+    xmin = np.minimum(np.minimum(X[:, 0], X[:, 1]), X[:, 2])
+    xmax = np.maximum(np.maximum(X[:, 0], X[:, 1]), X[:, 2])
+    ex1, ey1 = X[:, 1] - X[:, 0], Y[:, 1] - Y[:, 0]
+    ex2, ey2 = X[:, 2] - X[:, 0], Y[:, 2] - Y[:, 0]
+    den = ex1 * ey2 - ex2 * ey1
+    eps = 1e-7  # pixels; closes cracks where an edge passes exactly through pixel centres
+    r0 = np.maximum(np.ceil(ymin - eps), 0).astype(np.int64)
+    r1 = np.minimum(np.floor(ymax + eps), rows - 1).astype(np.int64)
+    keep = (r1 >= r0) & (np.abs(den) > 1e-12) & (xmax >= 0) & (xmin <= cols - 1)
+    if not keep.any():
+        return out
+    if not keep.all():
+        idx = np.flatnonzero(keep)
+        X, Y, values = X[idx], Y[idx], values[idx]
+        ex1, ey1, ex2, ey2, den = ex1[idx], ey1[idx], ex2[idx], ey2[idx], den[idx]
+        r0, r1 = r0[idx], r1[idx]
+    # Plane coefficients v = alpha x + beta y + gamma of every field on every triangle.
+    dv1 = values[:, 1, :] - values[:, 0, :]
+    dv2 = values[:, 2, :] - values[:, 0, :]
+    inv = (1.0 / den)[:, None]
+    alpha = (dv1 * ey2[:, None] - dv2 * ey1[:, None]) * inv
+    beta = (ex1[:, None] * dv2 - ex2[:, None] * dv1) * inv
+    gamma = values[:, 0, :] - alpha * X[:, 0:1] - beta * Y[:, 0:1]
+    # Row spans: (triangle, row) pairs and the x-interval of the triangle on that row.
+    nrows = r1 - r0 + 1
+    tri = np.repeat(np.arange(len(nrows)), nrows)
+    y = (np.take(r0, tri) + (np.arange(len(tri)) - np.repeat(np.cumsum(nrows) - nrows, nrows))
+         ).astype(np.float64)
+    xl = np.full(len(tri), np.inf)
+    xr = np.full(len(tri), -np.inf)
+    for i, j in ((0, 1), (1, 2), (2, 0)):  # edge from corner i to corner j
+        xa, ya = np.take(X[:, i], tri), np.take(Y[:, i], tri)
+        xb, yb = np.take(X[:, j], tri), np.take(Y[:, j], tri)
+        dy = yb - ya
+        ok = (y >= np.minimum(ya, yb) - eps) & (y <= np.maximum(ya, yb) + eps) & (dy != 0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = np.clip((y - ya) / dy, 0.0, 1.0)  # bounded even for near-flat edges
+        x = xa + u * (xb - xa)
+        np.minimum(xl, np.where(ok, x, np.inf), out=xl)
+        np.maximum(xr, np.where(ok, x, -np.inf), out=xr)
+    valid = xr >= xl
+    c0 = np.maximum(np.ceil(np.where(valid, xl, 0.0) - eps), 0).astype(np.int64)
+    c1 = np.minimum(np.floor(np.where(valid, xr, -1.0) + eps), cols - 1).astype(np.int64)
+    n = np.maximum(c1 - c0 + 1, 0)
+    span = np.repeat(np.arange(len(n)), n)
+    col = np.take(c0, span) + (np.arange(len(span)) - np.repeat(np.cumsum(n) - n, n))
+    row = np.take(y, span).astype(np.int64)
+    t = np.take(tri, span)
+    colf, rowf = col.astype(np.float64), row.astype(np.float64)
+    for k in range(k_fields):
+        out[k, row, col] = (np.take(alpha[:, k], t) * colf + np.take(beta[:, k], t) * rowf
+                            + np.take(gamma[:, k], t))
+    return out
+
+
+class GelSightRenderer:
+    """Turns pad contacts (in S) into a :class:`GelSightFrame`. Stateless per frame."""
+
+    def __init__(self, config: GelSightConfig):
+        config.validate()
+        self.config = cfg = config
+        self.W, self.H = cfg.image_width, cfg.image_height
+        self.s = cfg.internal_scale
+        self.Wc, self.Hc = self.W // self.s, self.H // self.s
+        self.px_m = cfg.pixel_size_mm * 1e-3
+        self.pc_m = self.px_m * self.s  # coarse pixel edge, m
+        self.area_c = self.pc_m**2
+        # Coarse pixel centre coordinates in S, m.
+        self.xc = (np.arange(self.Wc) + 0.5 - self.Wc / 2.0) * self.pc_m
+        self.yc = (np.arange(self.Hc) + 0.5 - self.Hc / 2.0) * self.pc_m
+        self.blur_c = cfg.blur_sigma_mm * 1e-3 / self.pc_m  # blur sigma in coarse pixels
+        az = np.deg2rad(np.asarray(cfg.light_azimuths_deg, dtype=np.float64))
+        el = math.radians(cfg.light_elevation_deg)
+        self._light_cos = np.cos(az) * math.cos(el)  # horizontal part of l (x_S)
+        self._light_sin = np.sin(az) * math.cos(el)  # (y_S)
+        self._sin_el = math.sin(el)
+        self._color_mat = (np.asarray(cfg.light_colors, dtype=np.float32)
+                           * np.float32(cfg.light_gain))  # (J, 3)
+        # m . l_j = [1, gx, gy] / norm . [sin(el), -cos(el) cos(az_j), -cos(el) sin(az_j)]
+        self._light_mat_t = np.stack([np.full(len(az), self._sin_el), -self._light_cos,
+                                      -self._light_sin]).astype(np.float32).T.copy()  # (J, 3)
+        self._color_mat_t = self._color_mat.T.copy()  # (3, J)
+        self.background = self._make_background()
+        self._bg16 = self.background.astype(np.int16)
+        # Marker rest positions (rows, cols, 2) in S, mm; and their stamp.
+        fov_w, fov_h = cfg.field_of_view_mm
+        mx = (np.arange(cfg.marker_cols) + 0.5) * fov_w / cfg.marker_cols - fov_w / 2.0
+        my = (np.arange(cfg.marker_rows) + 0.5) * fov_h / cfg.marker_rows - fov_h / 2.0
+        gx, gy = np.meshgrid(mx, my)
+        self.marker_rest_mm = np.stack([gx, gy], axis=-1)
+        self._make_stamps(cfg.marker_radius_mm / cfg.pixel_size_mm)
+        self._zero_markers = np.zeros((cfg.marker_rows, cfg.marker_cols, 3))
+        # cv2.remap maps (coarse-pixel coordinates) of the marker rest positions.
+        rest = self.marker_rest_mm.reshape(1, -1, 2) * 1e-3 / self.pc_m
+        self._marker_map_x = (rest[..., 0] + self.Wc / 2.0 - 0.5).astype(np.float32)
+        self._marker_map_y = (rest[..., 1] + self.Hc / 2.0 - 0.5).astype(np.float32)
+        self._rest_marker_px = self._marker_px(self._zero_markers)
+        ref = self._bg16.copy()
+        self._stamp_markers(ref, self._rest_marker_px)
+        self._ref16 = ref
+        self.reference_image = np.clip(ref, 0, 255).astype(np.uint8)
+        """Noise-free no-contact image (background with markers at rest)."""
+        self.reference_image.setflags(write=False)
+        # Noise bank: seeded Gaussian fields; each frame takes a window chosen from a hash of
+        # (seed, sample index), so images are deterministic and cheap.
+        self._noise_pad = 64
+        self._noise_bank = None
+        if cfg.noise_sigma > 0:
+            rng = np.random.default_rng(cfg.seed)
+            shape = (cfg.noise_bank_size, self.H + self._noise_pad, self.W + self._noise_pad, 3)
+            bank = rng.standard_normal(shape, dtype=np.float32) * np.float32(
+                cfg.noise_sigma * 255.0)
+            self._noise_bank = np.rint(bank).astype(np.int16)
+        self._zero_pressure = np.zeros((self.H, self.W), np.float32)
+        self._zero_pressure.setflags(write=False)
+
+    # ----------------------------------------------------------------------------- setup
+    def _make_background(self) -> np.ndarray:
+        cfg = self.config
+        if cfg.background_image:
+            img = cv2.imread(str(cfg.background_image), cv2.IMREAD_COLOR)
+            if img is None:
+                raise ValueError(f"GelSightConfig.background_image = {cfg.background_image!r} "
+                                 "could not be read as an image file (PNG/JPEG)")
+            img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+            return cv2.resize(img, (self.W, self.H), interpolation=cv2.INTER_AREA)
+        # Synthetic: each light brightens the side it sits on (falls off across the gel), plus
+        # a mild vignette, as in real GelSight no-contact frames.
+        x = (np.arange(self.W) + 0.5 - self.W / 2.0)[None, :]
+        y = (np.arange(self.H) + 0.5 - self.H / 2.0)[:, None]
+        R = 0.5 * math.hypot(self.W, self.H)
+        bg = np.full((self.H, self.W, 3), 95.0, np.float32)
+        az = np.deg2rad(np.asarray(cfg.light_azimuths_deg, dtype=np.float64))
+        for a, c in zip(az, cfg.light_colors, strict=True):
+            u = (x * math.cos(a) + y * math.sin(a)) / R
+            bg += (np.asarray(c, np.float32) * (45.0 + 30.0 * u).astype(np.float32)[..., None])
+        bg -= (25.0 * (x**2 + y**2) / R**2).astype(np.float32)[..., None]
+        return np.clip(np.rint(bg), 0, 255).astype(np.uint8)
+
+    def _marker_px(self, markers_mm: np.ndarray) -> np.ndarray:
+        """(N, 2) full-resolution pixel coordinates (col, row) of displaced marker centres."""
+        p = self.marker_rest_mm + markers_mm[..., :2]
+        ps = self.config.pixel_size_mm
+        col = p[..., 0] / ps + self.W / 2.0 - 0.5
+        row = p[..., 1] / ps + self.H / 2.0 - 0.5
+        return np.stack([col.ravel(), row.ravel()], axis=1)
+
+    def _make_stamps(self, r_px: float, nch: int = 3):
+        """Precomputes anti-aliased disk stamps for _STAMP_Q x _STAMP_Q sub-pixel offsets:
+        per-pixel keep factors (256 = untouched) and flat index offsets (incl. channels)."""
+        half = int(math.ceil(r_px + 1.0))
+        oy, ox = np.mgrid[-half:half + 1, -half:half + 1]
+        inside = ox**2 + oy**2 <= (r_px + 1.25) ** 2  # disk footprint incl. sub-pixel shift
+        ox, oy = ox[inside], oy[inside]
+        q = _STAMP_Q
+        sub = (np.arange(q) + 0.5) / q - 0.5  # sub-pixel offsets of the centre
+        stamps = np.empty((q, q, len(ox)), np.int32)
+        for iy, fy in enumerate(sub):
+            for ix, fx in enumerate(sub):
+                # Coverage by 4 x 4 supersampling of each pixel.
+                cov = np.zeros(len(ox))
+                for sy in (np.arange(4) + 0.5) / 4 - 0.5:
+                    for sx in (np.arange(4) + 0.5) / 4 - 0.5:
+                        cov += (ox + sx - fx) ** 2 + (oy + sy - fy) ** 2 <= r_px**2
+                cov /= 16.0
+                stamps[iy, ix] = np.rint(256.0 * (1.0 - self.config.marker_darkness * cov))
+        self._stamp_keep = np.repeat(stamps.reshape(q * q, -1), nch, axis=1)  # (q*q, k*nch)
+        self._stamp_off = ((oy * self.W + ox)[:, None] * nch + np.arange(nch)).ravel()
+        self._stamp_half = half
+
+    def _stamp_markers(self, img16: np.ndarray, centres: np.ndarray) -> None:
+        """Darkens anti-aliased disks of radius marker_radius_mm at `centres` (N, 2) (col, row)
+        in place: I <- I (1 - darkness * coverage). Centres are clamped into the image."""
+        cfg = self.config
+        if not cfg.draw_markers or cfg.marker_darkness <= 0:
+            return
+        h = self._stamp_half
+        c = np.empty_like(centres)
+        np.clip(centres[:, 0], h, self.W - 1 - h, out=c[:, 0])
+        np.clip(centres[:, 1], h, self.H - 1 - h, out=c[:, 1])
+        ic = np.rint(c)
+        q = _STAMP_Q
+        qi = np.clip(((c - ic + 0.5) * q).astype(np.int64), 0, q - 1)
+        ic = ic.astype(np.int64)
+        base = (ic[:, 1] * self.W + ic[:, 0]) * img16.shape[2]
+        flat = (base[:, None] + self._stamp_off[None, :]).ravel()
+        view = img16.reshape(-1)
+        vals = np.take(view, flat).astype(np.int32)
+        vals *= self._stamp_keep[qi[:, 1] * q + qi[:, 0]].ravel()
+        vals >>= 8
+        np.put(view, flat, vals)
+
+    def _noise_window(self, sample_index: int):
+        if self._noise_bank is None:
+            return None
+        h = _splitmix64(_splitmix64(int(self.config.seed)) ^ (int(sample_index) & (2**63 - 1)))
+        b = h % self.config.noise_bank_size
+        oy = (h >> 16) % (self._noise_pad + 1)
+        ox = (h >> 32) % (self._noise_pad + 1)
+        return self._noise_bank[b, oy:oy + self.H, ox:ox + self.W]
+
+    def _compose(self, img16: np.ndarray, sample_index: int) -> np.ndarray:
+        noise = self._noise_window(sample_index)
+        if noise is None:
+            return cv2.add(img16, np.zeros_like(img16), dtype=cv2.CV_8U)
+        return cv2.add(img16, noise, dtype=cv2.CV_8U)
+
+    # ----------------------------------------------------------------------------- render
+    def no_contact_frame(self, sample_index: int = 0, t: float = float("nan"),
+                         wrench: np.ndarray | None = None) -> GelSightFrame:
+        img = self._compose(self._ref16, sample_index)
+        img.setflags(write=False)
+        m = self._zero_markers.copy()
+        m.setflags(write=False)
+        w = np.zeros(6) if wrench is None else np.asarray(wrench, float).copy()
+        w.setflags(write=False)
+        return GelSightFrame(image=img, pressure=self._zero_pressure, markers=m, wrench=w,
+                             sample_index=int(sample_index), time=t)
+
+    def _contact_fields(self, contacts: list[PadContact]):
+        """Rasterises all patches: returns per-contact pressure (n, Hc, Wc), geometric depth
+        (Hc, Wc, max over patches) and the vertex-level cross-check sums."""
+        cfg = self.config
+        n = len(contacts)
+        press = np.zeros((n, self.Hc, self.Wc), np.float32)
+        depth = np.zeros((self.Hc, self.Wc), np.float32)
+        buf = np.zeros((2, self.Hc, self.Wc), np.float32)
+        sum_dp = sum_dg = field_sum = solver_sum = 0.0
+        for i, c in enumerate(contacts):
+            if c.is_point:
+                fn = -float(c.F_So_S[5])  # force on the pad pushes it along -z_S
+                if fn <= 0:
+                    continue
+                sig = cfg.point_contact_radius_mm * 1e-3
+                gx = np.exp(-0.5 * ((self.xc - c.p_SC[0]) / sig) ** 2)
+                gy = np.exp(-0.5 * ((self.yc - c.p_SC[1]) / sig) ** 2)
+                g = np.outer(gy, gx)
+                tot = g.sum() * self.area_c
+                if tot > 0:
+                    press[i] = (g * (fn / tot)).astype(np.float32)
+                continue
+            V, P, T = c.vertices_S, np.maximum(c.pressures, 0.0), c.triangles
+            if T is None or len(T) == 0:
+                continue
+            # Exact integral of the piecewise-linear field over the patch projected on the pad
+            # plane (= its normal force), used to make the map consistent with the solver.
+            a = V[T[:, 1], :2] - V[T[:, 0], :2]
+            b = V[T[:, 2], :2] - V[T[:, 0], :2]
+            area_xy = 0.5 * np.abs(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])
+            f_field = float((area_xy * P[T].mean(axis=1)).sum())
+            f_solver = max(0.0, -float(c.F_So_S[5]))
+            field_sum += f_field
+            solver_sum += f_solver
+            if cfg.pressure_normalization == "solver_force":
+                P = P * (f_solver / f_field) if f_field > 0 else np.zeros_like(P)
+            xy = np.empty((len(V), 2))
+            xy[:, 0] = V[:, 0] / self.pc_m + self.Wc / 2.0 - 0.5
+            xy[:, 1] = V[:, 1] / self.pc_m + self.Hc / 2.0 - 0.5
+            dg = np.maximum(-V[:, 2], 0.0)
+            vals = np.stack([P, dg], axis=1)[T]  # (m, 3, 2)
+            buf.fill(0.0)
+            rasterize_linear(xy[T], vals, (self.Hc, self.Wc), out=buf)
+            press[i] = buf[0]
+            np.maximum(depth, buf[1], out=depth)
+            pressed = P > 1e-3 * max(P.max(), 1e-12)
+            sum_dp += float(P[pressed].sum()) * cfg.gel_thickness_m / cfg.gel_modulus_pa
+            sum_dg += float(dg[pressed].sum())
+        ratio = field_sum / solver_sum if solver_sum > 0 else float("nan")
+        return press, depth, sum_dp, sum_dg, ratio
+
+    def _shear_field(self, contacts, press, p_tot):
+        """Tangential traction (2, Hc, Wc) on the gel, Pa: each patch's net tangential force
+        and torsion spread in proportion to its pressure, then limited by mu p."""
+        tau = np.zeros((2, self.Hc, self.Wc), np.float32)
+        X, Y = self.xc[None, :], self.yc[:, None]
+        for i, c in enumerate(contacts):
+            p = press[i]
+            P = float(p.sum()) * self.area_c
+            if P <= 0:
+                continue
+            t_So, f = c.F_So_S[:3], c.F_So_S[3:]
+            cx = float((p * X).sum()) * self.area_c / P
+            cy = float((p * Y).sum()) * self.area_c / P
+            m_c = t_So[2] - (cx * f[1] - cy * f[0])  # torsion about the normal at the centroid
+            rx, ry = X - cx, Y - cy
+            J = float((p * (rx * rx + ry * ry)).sum()) * self.area_c
+            kt = m_c / J if J > 0 else 0.0
+            tau[0] += p * np.float32(f[0] / P) - (p * np.float32(kt)) * ry.astype(np.float32)
+            tau[1] += p * np.float32(f[1] / P) + (p * np.float32(kt)) * rx.astype(np.float32)
+        mu = self.config.friction_coefficient
+        mag = np.sqrt(tau[0] ** 2 + tau[1] ** 2)
+        lim = mu * p_tot
+        over = mag > lim
+        if over.any():
+            scale = np.where(over, lim / np.maximum(mag, 1e-30), 1.0).astype(np.float32)
+            tau *= scale[None]
+        return tau
+
+    def render(self, contacts: list[PadContact], sample_index: int = 0,
+               t: float = float("nan"), timings: dict | None = None) -> GelSightFrame:
+        """Renders one frame. `timings` (optional) accumulates seconds under 'rasterise' and
+        'shading'."""
+        cfg = self.config
+        wrench = np.zeros(6)
+        for c in contacts:
+            wrench += c.F_So_S
+        if not contacts:
+            return self.no_contact_frame(sample_index, t, wrench)
+        t0 = time.perf_counter()
+        press, depth_geo, sum_dp, sum_dg, field_ratio = self._contact_fields(contacts)
+        p_tot = press.sum(axis=0)
+        if cfg.indentation_source == "pressure":
+            delta = p_tot * np.float32(cfg.gel_thickness_m / cfg.gel_modulus_pa)
+        else:
+            delta = depth_geo
+        t1 = time.perf_counter()
+        if float(p_tot.max(initial=0.0)) <= 0.0:
+            frame = self.no_contact_frame(sample_index, t, wrench)
+            if timings is not None:
+                timings["rasterise"] = timings.get("rasterise", 0.0) + t1 - t0
+            return frame
+        # Elastomer spreading of indentation and shear displacement (one 3-channel blur).
+        np.minimum(delta, np.float32(cfg.gel_thickness_m), out=delta)  # gel bottoms out
+        tau = self._shear_field(contacts, press, p_tot)
+        k_shear = np.float32(cfg.gel_thickness_m / cfg.shear_modulus_pa)  # u = tau H / G
+        fields = cv2.merge([tau[0] * k_shear, tau[1] * k_shear, delta])
+        if self.blur_c > 0:
+            fields = cv2.GaussianBlur(fields, (0, 0), self.blur_c,
+                                      borderType=cv2.BORDER_CONSTANT)
+        d_b = np.ascontiguousarray(fields[..., 2])
+        # Marker displacement (mm): bilinear samples of [u_x, u_y, -delta] at rest positions.
+        m = cv2.remap(fields, self._marker_map_x, self._marker_map_y, cv2.INTER_LINEAR,
+                      borderMode=cv2.BORDER_CONSTANT)[0].astype(np.float64)
+        m[:, 2] *= -1.0
+        markers = (m * 1e3).reshape(cfg.marker_rows, cfg.marker_cols, 3)
+        # Shading: normals of the indented surface z_S = -delta(x, y) from the height-map
+        # gradient; Lambertian lights at grazing elevation on the camera side (see docs).
+        inv2h = 1.0 / (2.0 * self.pc_m)
+        gx = cv2.Sobel(d_b, cv2.CV_32F, 1, 0, ksize=1, scale=inv2h,
+                       borderType=cv2.BORDER_REPLICATE)
+        gy = cv2.Sobel(d_b, cv2.CV_32F, 0, 1, ksize=1, scale=inv2h,
+                       borderType=cv2.BORDER_REPLICATE)
+        inv_norm = 1.0 / np.sqrt(1.0 + gx * gx + gy * gy)
+        G = cv2.merge([inv_norm, gx * inv_norm, gy * inv_norm])
+        cos_inc = cv2.transform(G, self._light_mat_t)  # (Hc, Wc, J): m . l_j per pixel
+        np.maximum(cos_inc, 0.0, out=cos_inc)
+        cos_inc -= np.float32(self._sin_el)
+        delta_rgb = cv2.transform(cos_inc, self._color_mat_t)  # (Hc, Wc, 3) image levels
+        d16 = np.rint(delta_rgb).astype(np.int16)
+        if self.s > 1:
+            d16 = cv2.resize(d16, (self.W, self.H), interpolation=cv2.INTER_LINEAR)
+        img16 = cv2.add(self._bg16, d16)
+        self._stamp_markers(img16, self._marker_px(markers))
+        img = self._compose(img16, sample_index)
+        if self.s > 1:
+            pressure = cv2.resize(p_tot, (self.W, self.H), interpolation=cv2.INTER_LINEAR)
+        else:
+            pressure = p_tot
+        t2 = time.perf_counter()
+        if timings is not None:
+            timings["rasterise"] = timings.get("rasterise", 0.0) + t1 - t0
+            timings["shading"] = timings.get("shading", 0.0) + t2 - t1
+        for a in (img, pressure, markers, wrench):
+            a.setflags(write=False)
+        return GelSightFrame(
+            image=img, pressure=pressure, markers=markers, wrench=wrench,
+            sample_index=int(sample_index), time=t, num_contacts=len(contacts),
+            pressure_force_n=float(p_tot.sum()) * self.area_c,
+            max_indentation_mm=float(delta.max()) * 1e3,
+            indentation_ratio=(sum_dp / sum_dg) if sum_dg > 0 else float("nan"),
+            field_force_ratio=field_ratio)
+
+
+# --------------------------------------------------------------------------------- helpers
+def tactile_difference_image(frame: np.ndarray, first_frame: np.ndarray) -> np.ndarray:
+    """Learning-pipeline preprocessing (paper / authors' code): frame minus the episode's
+    first frame, + 0.5, clipped to [0, 1]. uint8 inputs are scaled by 1/255 first; float inputs
+    are taken as already in [0, 1]. Returns float32 of the same shape."""
+    def to_unit(a):
+        a = np.asarray(a)
+        if a.dtype == np.uint8:
+            return a.astype(np.float32) / np.float32(255.0)
+        return a.astype(np.float32)
+
+    f, f0 = to_unit(frame), to_unit(first_frame)
+    if f.shape != f0.shape:
+        raise ValueError(f"frame shape {f.shape} != first_frame shape {f0.shape}")
+    return np.clip(f - f0 + np.float32(0.5), 0.0, 1.0)
+
+
+def pressure_heatmap(pressure_map: np.ndarray, max_pressure_pa: float | None = None,
+                     colormap: int = cv2.COLORMAP_INFERNO) -> np.ndarray:
+    """Renders a pressure map (H, W) or (H, W, 1) in Pa as an (H, W, 3) uint8 RGB heat map.
+    `max_pressure_pa` fixes the colour scale (for videos); default: the map's maximum."""
+    p = np.asarray(pressure_map, dtype=np.float32)
+    if p.ndim == 3:
+        p = p[..., 0]
+    top = float(p.max(initial=0.0)) if max_pressure_pa is None else float(max_pressure_pa)
+    scaled = np.zeros_like(p) if top <= 0 else np.clip(p / top, 0.0, 1.0)
+    bgr = cv2.applyColorMap(np.rint(scaled * 255).astype(np.uint8), colormap)
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def write_png(path, image: np.ndarray) -> None:
+    """Writes an RGB(A) uint8 or float [0, 1] image (H, W[, C]) to a PNG file."""
+    a = np.asarray(image)
+    if a.dtype != np.uint8:
+        a = np.rint(np.clip(a, 0.0, 1.0) * 255).astype(np.uint8)
+    if a.ndim == 3 and a.shape[2] == 1:
+        a = a[..., 0]
+    if a.ndim == 3 and a.shape[2] == 3:
+        a = cv2.cvtColor(a, cv2.COLOR_RGB2BGR)
+    elif a.ndim == 3 and a.shape[2] == 4:
+        a = cv2.cvtColor(a, cv2.COLOR_RGBA2BGRA)
+    if not cv2.imwrite(str(path), a):
+        raise OSError(f"could not write PNG {path}")
+
+
+def config_replace(config: GelSightConfig, **changes) -> GelSightConfig:
+    """dataclasses.replace with validation."""
+    return dataclasses.replace(config, **changes)
+
