@@ -1,0 +1,143 @@
+"""The ``mulsa`` command line: a thin layer over the library.
+
+    mulsa run packing --base hard_slanted --seed 3 [--meshcat] [--replay out.html] [--json]
+
+Errors in the input (unknown base, negative seed, malformed YAML) print one line
+naming the bad value and the allowed ones, and exit with status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from mulsa_drake import geometry as g
+
+
+class CliError(Exception):
+    """A user error: printed as one line, exit status 2."""
+
+
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"seed must be a non-negative integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"seed must be a non-negative integer, got {value}")
+    return value
+
+
+def _out_path(text: str) -> Path:
+    p = Path(text)
+    if p.exists() and p.is_dir():
+        raise argparse.ArgumentTypeError(f"{text!r} is a directory; give a file name")
+    return p
+
+
+def _add_run_parser(sub) -> None:
+    run = sub.add_parser(
+        "run", help="run one scripted-expert episode of a task",
+        description="Run one scripted-expert episode in the simulator and print its outcome.",
+    )
+    tasks = run.add_subparsers(dest="task", metavar="TASK", required=True)
+    pk = tasks.add_parser(
+        "packing", help="dense packing: insert the peg past the bump",
+        description="Dense packing: the Panda inserts the peg past the base's bump.",
+    )
+    pk.add_argument("--base", default="hard_slanted", choices=g.PRINTED_BASES + ("real_objects",),
+                    help="which base (default: hard_slanted)")
+    pk.add_argument("--seed", type=_seed, default=0, help="episode seed (start pose, expert variation)")
+    pk.add_argument("--scenario", type=Path, default=None,
+                    help="scenario YAML (see diagrams/); command-line flags override it")
+    pk.add_argument("--no-camera", action="store_true", help="run without the RGB camera (faster)")
+    pk.add_argument("--meshcat", action="store_true",
+                    help="serve a live Meshcat view (open the printed URL); runs at real time")
+    pk.add_argument("--replay", type=_out_path, default=None,
+                    help="write a self-contained Meshcat HTML replay of the episode")
+    pk.add_argument("--json", action="store_true", help="print exactly one JSON object with the outcome")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="mulsa",
+        description="mulsa_drake: the See, Hear, and Feel (MulSA) study in Drake simulation.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    _add_run_parser(sub)
+    return parser
+
+
+def _load_scenario(args):
+    from mulsa_drake.config import ConfigError, Scenario, load_scenario
+
+    try:
+        scenario = load_scenario(args.scenario) if args.scenario else Scenario()
+    except ConfigError as e:
+        raise CliError(str(e)) from None
+    scenario.task = args.task
+    if args.task == "packing":
+        scenario.packing.base = args.base
+    if args.no_camera:
+        scenario.camera.enabled = False
+    try:
+        return scenario.validate()
+    except ConfigError as e:
+        raise CliError(str(e)) from None
+
+
+def cmd_run(args) -> int:
+    from mulsa_drake.episodes import run_expert_episode
+
+    scenario = _load_scenario(args)
+    result = run_expert_episode(
+        scenario, seed=args.seed, meshcat=args.meshcat, replay=args.replay,
+        log=(lambda m: print(m, file=sys.stderr)) if not args.json else None,
+    )
+    record = {
+        "task": args.task,
+        "base": scenario.packing.base,
+        "seed": args.seed,
+        "success": result.success,
+        "reason": result.reason,
+        "duration": round(result.wall_time, 3),
+        "sim_time": round(result.sim_time, 3),
+        "real_time_factor": round(result.real_time_factor, 3),
+    }
+    if args.replay:
+        record["replay"] = str(args.replay)
+    if args.json:
+        print(json.dumps(record))
+    else:
+        status = "success" if result.success else "failure"
+        print(f"{args.task} {record['base']} seed {args.seed}: {status} ({result.reason}) "
+              f"after {result.sim_time:.1f} s simulated in {result.wall_time:.1f} s "
+              f"(real-time factor {result.real_time_factor:.2f})")
+        if args.replay:
+            print(f"replay written to {args.replay}")
+    return 0
+
+
+COMMANDS = {"run": cmd_run}
+
+
+def main(argv: list[str] | None = None) -> int:
+    import logging
+
+    logging.getLogger("drake").setLevel(logging.WARNING)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return COMMANDS[args.command](args)
+    except CliError as e:
+        print(f"mulsa {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

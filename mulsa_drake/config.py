@@ -1,0 +1,186 @@
+"""Typed scenario configuration, loadable from YAML (``diagrams/*.yaml``).
+
+Like Drake's ``examples/hardware_sim``: a ``Scenario`` dataclass whose fields are
+themselves dataclasses with documented defaults. Loading goes through
+``pydrake.common.yaml.yaml_load_typed`` and rejects unknown keys with a message
+naming the key and the allowed ones.
+"""
+
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
+
+from mulsa_drake import geometry as g
+
+TASKS = ("packing", "pouring")
+
+
+class ConfigError(ValueError):
+    """A scenario value or YAML file that cannot be used; the message says why."""
+
+
+def _check_positive(name: str, value: float) -> None:
+    if not (isinstance(value, (int, float)) and value > 0 and math.isfinite(value)):
+        raise ConfigError(f"{name} must be a positive number, got {value!r}")
+
+
+@dataclass
+class PlantParams:
+    """MultibodyPlant settings: discrete SAP, hydroelastic contact."""
+
+    time_step: float = 0.002  # s; the arm's joint PD runs at this rate (500 Hz)
+    contact_model: str = "hydroelastic_with_fallback"
+    discrete_contact_approximation: str = "sap"
+
+    def validate(self) -> None:
+        _check_positive("plant.time_step", self.time_step)
+        if self.time_step > 0.005:
+            raise ConfigError(
+                f"plant.time_step={self.time_step} s is too coarse: joint control must run at >= 200 Hz "
+                "(time_step <= 0.005)"
+            )
+
+
+@dataclass
+class RobotParams:
+    """Panda arm, hand and their low-level control."""
+
+    # Joint PD gains of the arm (implicit PD in the plant, at the plant rate).
+    kp: list[float] = field(default_factory=lambda: [600.0, 600.0, 600.0, 600.0, 250.0, 150.0, 50.0])
+    kd: list[float] = field(default_factory=lambda: [50.0, 50.0, 50.0, 50.0, 20.0, 12.0, 5.0])
+    grip_force: float = 20.0  # N, normal force of each finger on the held object
+    # Differential IK.
+    diff_ik_rate_hz: float = 200.0
+    max_tcp_speed: float = 0.10  # m/s clamp on the commanded TCP translational speed
+    max_tcp_angular_speed: float = 0.5  # rad/s
+    # Use Drake's drake_models Panda meshes for the arm's visuals (needs them installed).
+    use_drake_models_meshes: bool = False
+
+    def validate(self) -> None:
+        if len(self.kp) != 7 or len(self.kd) != 7:
+            raise ConfigError(f"robot.kp and robot.kd need 7 values each, got {len(self.kp)} and {len(self.kd)}")
+        _check_positive("robot.grip_force", self.grip_force)
+        if self.grip_force > 70.0:
+            raise ConfigError(f"robot.grip_force={self.grip_force} N exceeds the Panda hand's continuous 70 N")
+        _check_positive("robot.diff_ik_rate_hz", self.diff_ik_rate_hz)
+
+
+@dataclass
+class CameraParams:
+    """Third-person RGB camera (RgbdSensor on RenderEngineVtk)."""
+
+    enabled: bool = True
+    width: int = 320
+    height: int = 240
+    fps: float = 10.0  # the paper records at 60 Hz; the policy consumes 10 Hz
+    fov_y_deg: float = 45.0
+    # Camera position and the point it looks at, in W (m). It faces the robot from
+    # behind the base, low enough that the base's back wall hides the pocket.
+    position: list[float] = field(default_factory=lambda: [1.20, 0.28, 0.40])
+    target: list[float] = field(default_factory=lambda: [0.42, 0.0, 0.20])
+
+    def validate(self) -> None:
+        if self.width <= 0 or self.height <= 0:
+            raise ConfigError(f"camera resolution must be positive, got {self.width}x{self.height}")
+        _check_positive("camera.fps", self.fps)
+
+
+@dataclass
+class PackingParams:
+    """The dense-packing task."""
+
+    base: str = "hard_slanted"
+    step: float = 0.0005  # m per action per axis per 10 Hz tick (authors' code)
+    # Random start: TCP offset above the pocket centre (m), uniform in these ranges.
+    start_xy_range: float = 0.020
+    start_height_range: list[float] = field(default_factory=lambda: [0.015, 0.035])  # peg tip above rim
+    time_limit: float = 40.0  # s of simulated time
+    force_limit: float = 25.0  # N on the held object from the scene: "excessive force"
+    slip_limit: float = 0.012  # m the object may slide in the grasp before it counts as lost
+    tilt_limit_deg: float = 10.0  # the object tilted further in the grasp: knocked askew, a failure
+
+    def validate(self) -> None:
+        if self.base not in g.PACKING_BASES:
+            raise ConfigError(f"unknown packing base {self.base!r}; allowed: {', '.join(g.PACKING_BASES)}")
+        _check_positive("packing.step", self.step)
+        _check_positive("packing.time_limit", self.time_limit)
+        _check_positive("packing.force_limit", self.force_limit)
+
+
+@dataclass
+class Scenario:
+    """Everything needed to build a station and run an episode of a task."""
+
+    task: str = "packing"
+    plant: PlantParams = field(default_factory=PlantParams)
+    robot: RobotParams = field(default_factory=RobotParams)
+    camera: CameraParams = field(default_factory=CameraParams)
+    packing: PackingParams = field(default_factory=PackingParams)
+    policy_rate_hz: float = 10.0
+
+    def validate(self) -> "Scenario":
+        if self.task not in TASKS:
+            raise ConfigError(f"unknown task {self.task!r}; allowed: {', '.join(TASKS)}")
+        self.plant.validate()
+        self.robot.validate()
+        self.camera.validate()
+        self.packing.validate()
+        _check_positive("policy_rate_hz", self.policy_rate_hz)
+        return self
+
+
+def _field_names(cls) -> list[str]:
+    return [f.name for f in dataclasses.fields(cls)]
+
+
+def _check_keys(data: Any, cls, where: str) -> None:
+    """Reject unknown keys with a message naming them and the allowed ones."""
+    if not isinstance(data, dict):
+        return
+    hints = {f.name: f for f in dataclasses.fields(cls)}
+    for key, value in data.items():
+        if key not in hints:
+            raise ConfigError(
+                f"unknown key {where}{key!r}; allowed keys: {', '.join(_field_names(cls))}"
+            )
+        sub = hints[key].default_factory if hints[key].default_factory is not dataclasses.MISSING else None
+        if sub is not None and dataclasses.is_dataclass(sub()):
+            _check_keys(value, type(sub()), f"{where}{key}.")
+
+
+def load_scenario(path: str | Path | None = None, *, data: str | None = None) -> Scenario:
+    """Loads a Scenario from a YAML file (or string); missing keys keep their defaults."""
+    import yaml
+
+    if path is not None:
+        path = Path(path)
+        if not path.is_file():
+            raise ConfigError(f"scenario file {str(path)!r} does not exist")
+        text = path.read_text()
+    else:
+        text = data or "{}"
+    try:
+        raw = yaml.safe_load(text) or {}
+    except yaml.YAMLError as e:
+        where = str(path) if path else "scenario"
+        mark = getattr(e, "problem_mark", None)
+        at = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        problem = getattr(e, "problem", None) or str(e).splitlines()[0]
+        raise ConfigError(f"malformed YAML in {where}{at}: {problem}") from None
+    if not isinstance(raw, dict):
+        raise ConfigError(f"a scenario must be a YAML mapping, got {type(raw).__name__}")
+    _check_keys(raw, Scenario, "")
+    try:
+        scenario = yaml_load_typed(schema=Scenario, data=text or "{}", allow_schema_with_no_yaml=True)
+    except Exception as e:  # yaml_load_typed raises RuntimeError on type errors
+        raise ConfigError(f"invalid scenario {str(path) if path else ''}: {e}") from None
+    return scenario.validate()
+
+
+def dump_scenario(scenario: Scenario) -> str:
+    return yaml_dump_typed(scenario)

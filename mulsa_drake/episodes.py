@@ -1,0 +1,56 @@
+"""Run episodes of a task from a Scenario: the library entry point the CLI uses."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Callable
+
+from mulsa_drake.config import Scenario
+from mulsa_drake.io import write_text_atomic
+from mulsa_drake.station import Station, build_station
+from mulsa_drake.tasks.common import EpisodeLoop, Outcome
+
+
+def task_for(scenario: Scenario):
+    """The task object (reset, end conditions, metrics) for ``scenario.task``."""
+    if scenario.task == "packing":
+        from mulsa_drake.tasks.packing import PackingTask
+
+        return PackingTask(scenario)
+    raise ValueError(f"unknown task {scenario.task!r}; allowed: packing")
+
+
+def expert_for(station: Station):
+    """The scripted expert policy for the station's task and condition."""
+    if station.scenario.task == "packing":
+        from mulsa_drake.tasks.packing import make_expert
+
+        return make_expert(station)
+    raise ValueError(f"no expert for task {station.scenario.task!r}")
+
+
+def start_meshcat():
+    """Drake's Meshcat server (pydrake.geometry.Meshcat) on a free local port."""
+    from pydrake.geometry import Meshcat, MeshcatParams
+
+    params = MeshcatParams()
+    params.port = 0  # any free port
+    return Meshcat(params)
+
+
+def run_expert_episode(
+    scenario: Scenario, *, seed: int, meshcat: bool = False, replay: str | Path | None = None,
+    log: Callable[[str], None] | None = None,
+) -> Outcome:
+    """One scripted-expert episode; optionally live in Meshcat and/or saved as HTML."""
+    mc = start_meshcat() if (meshcat or replay) else None
+    if mc is not None and meshcat and log:
+        log(f"Meshcat is serving the live view at {mc.web_url()}")
+    station = build_station(scenario, meshcat=mc)
+    loop = EpisodeLoop(station, expert_for(station), task_for(scenario))
+    if meshcat:
+        loop.simulator.set_target_realtime_rate(1.0)
+    outcome = loop.run(seed, record_meshcat=mc is not None)
+    if replay is not None:
+        write_text_atomic(replay, mc.StaticHtml())
+    return outcome

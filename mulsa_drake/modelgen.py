@@ -1,0 +1,427 @@
+"""Generates the model files under ``models/`` from :mod:`mulsa_drake.geometry`.
+
+Run ``python -m mulsa_drake.modelgen`` after changing a dimension; a test checks
+that the committed files equal what this module writes.
+
+* ``panda/panda_arm.urdf``: the Franka Panda arm from its published modified-DH
+  kinematics, joint limits and link masses; link inertias are those of solid
+  cylinders (radius 5 cm) along each link's segment.
+* ``panda/panda_hand_gelsight.urdf``: the Panda hand, two prismatic fingers, and a
+  GelSight pad on each fingertip (compliant-hydroelastic elastomer on a rigid
+  backing) with its sensing frame ``gelsight_left`` / ``gelsight_right``.
+* ``packing/peg.sdf`` and ``packing/base_<name>.sdf`` for the four printed bases.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from xml.sax.saxutils import escape
+
+import numpy as np
+from pydrake.math import RollPitchYaw, RotationMatrix
+
+from mulsa_drake import geometry as g
+
+MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
+
+_WHITE = "0.93 0.93 0.93 1"
+_DARK = "0.25 0.25 0.27 1"
+
+
+def _f(x: float) -> str:
+    return f"{x:.9g}"
+
+
+def _v(xs) -> str:
+    return " ".join(_f(float(x)) for x in xs)
+
+
+def _rot_x(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+
+
+def _rpy_of(R: np.ndarray) -> tuple[float, float, float]:
+    """Roll-pitch-yaw (URDF convention, R = Rz(y) Ry(p) Rx(r)); robust at gimbal lock."""
+    rpy = RollPitchYaw(RotationMatrix(np.asarray(R, float)))
+    return rpy.roll_angle(), rpy.pitch_angle(), rpy.yaw_angle()
+
+
+def _cylinder_inertia(m: float, r: float, p0, p1) -> tuple[np.ndarray, np.ndarray]:
+    """COM and rotational inertia (about COM) of a solid cylinder from p0 to p1."""
+    p0, p1 = np.asarray(p0, float), np.asarray(p1, float)
+    seg = p1 - p0
+    L = float(np.linalg.norm(seg))
+    u = seg / L if L > 1e-9 else np.array([0.0, 0.0, 1.0])
+    L = max(L, 0.08)
+    i_perp = m * (3 * r * r + L * L) / 12.0
+    i_axial = m * r * r / 2.0
+    Ic = i_perp * (np.eye(3) - np.outer(u, u)) + i_axial * np.outer(u, u)
+    return 0.5 * (p0 + p1), Ic
+
+
+def _capsule_visual(name: str, p0, p1, r: float, color: str) -> str:
+    """A cylinder (with sphere caps) from p0 to p1 as URDF visual elements."""
+    p0, p1 = np.asarray(p0, float), np.asarray(p1, float)
+    seg = p1 - p0
+    L = float(np.linalg.norm(seg))
+    out = []
+    if L > 1e-6:
+        z = seg / L
+        x = np.cross([0, 0, 1.0], z) if abs(z[2]) < 0.99 else np.array([1.0, 0, 0])
+        x /= np.linalg.norm(x)
+        y = np.cross(z, x)
+        R = np.column_stack([x, y, z])
+        rpy = _rpy_of(R)
+        mid = 0.5 * (p0 + p1)
+        out.append(
+            f'    <visual name="{name}_body">\n'
+            f'      <origin xyz="{_v(mid)}" rpy="{_v(rpy)}"/>\n'
+            f'      <geometry><cylinder radius="{_f(r)}" length="{_f(L)}"/></geometry>\n'
+            f'      <material name="{name}_mat"><color rgba="{color}"/></material>\n'
+            "    </visual>\n"
+        )
+    for k, p in enumerate((p0, p1)):
+        out.append(
+            f'    <visual name="{name}_cap{k}">\n'
+            f'      <origin xyz="{_v(p)}"/>\n'
+            f'      <geometry><sphere radius="{_f(r)}"/></geometry>\n'
+            f'      <material name="{name}_cap_mat"><color rgba="{color}"/></material>\n'
+            "    </visual>\n"
+        )
+    return "".join(out)
+
+
+def _housing_visual(name: str, r: float, length: float, color: str = _DARK, z: float = 0.0) -> str:
+    return (
+        f'    <visual name="{name}">\n'
+        f'      <origin xyz="0 0 {_f(z)}"/>\n'
+        f'      <geometry><cylinder radius="{_f(r)}" length="{_f(length)}"/></geometry>\n'
+        f'      <material name="{name}_mat"><color rgba="{color}"/></material>\n'
+        "    </visual>\n"
+    )
+
+
+def _inertial(m: float, com, I: np.ndarray) -> str:
+    return (
+        "    <inertial>\n"
+        f'      <origin xyz="{_v(com)}"/>\n'
+        f'      <mass value="{_f(m)}"/>\n'
+        f'      <inertia ixx="{_f(I[0, 0])}" ixy="{_f(I[0, 1])}" ixz="{_f(I[0, 2])}" '
+        f'iyy="{_f(I[1, 1])}" iyz="{_f(I[1, 2])}" izz="{_f(I[2, 2])}"/>\n'
+        "    </inertial>\n"
+    )
+
+
+def _joint_origin(a: float, d: float, alpha: float) -> tuple[np.ndarray, tuple]:
+    """Pose of joint frame i in link i-1 for modified DH (theta = 0)."""
+    xyz = np.array([a, -d * math.sin(alpha), d * math.cos(alpha)])
+    return xyz, (alpha, 0.0, 0.0)
+
+
+def panda_arm_urdf() -> str:
+    mdh = g.PANDA_MDH
+    # Segment (in link i) from its origin to the next joint's origin.
+    nxt = []
+    for i in range(7):
+        if i < 6:
+            a, d, al = mdh[i + 1]
+            xyz, _ = _joint_origin(a, d, al)
+        else:
+            xyz = np.array([0.0, 0.0, g.PANDA_FLANGE_D])
+        nxt.append(xyz)
+    # Visual segments per link, chosen so that the chain reads as a Panda.
+    segs = {
+        1: ((0, 0, -0.19), (0, 0, 0.0)),
+        2: ((0, 0, 0), (0, -0.19, 0)),
+        3: ((0, 0, -0.12), tuple(nxt[2])),
+        4: ((0, 0, 0), (-0.0825, 0.12, 0)),
+        5: ((0, 0, -0.26), (0, 0, 0)),
+        6: ((0, 0, 0), tuple(nxt[5])),
+        7: ((0, 0, 0), (0, 0, 0.075)),
+    }
+    radii = {1: 0.06, 2: 0.06, 3: 0.055, 4: 0.055, 5: 0.05, 6: 0.045, 7: 0.04}
+    out = ['<?xml version="1.0"?>\n',
+           "<!-- Generated by mulsa_drake.modelgen from the published Panda MDH table. -->\n",
+           '<robot name="panda" xmlns:drake="http://drake.mit.edu">\n']
+    # Base link 0.
+    com, I = _cylinder_inertia(g.PANDA_BASE_MASS, 0.08, (0, 0, 0), (0, 0, 0.14))
+    out.append('  <link name="panda_link0">\n')
+    out.append(_inertial(g.PANDA_BASE_MASS, com, I))
+    out.append(_capsule_visual("link0", (-0.03, 0, 0.05), (0, 0, 0.14), 0.07, _WHITE))
+    out.append(
+        '    <visual name="link0_plate">\n      <origin xyz="0 0 0.005"/>\n'
+        '      <geometry><box size="0.24 0.2 0.01"/></geometry>\n'
+        f'      <material name="link0_plate_mat"><color rgba="{_DARK}"/></material>\n    </visual>\n'
+    )
+    out.append("  </link>\n")
+    for i in range(1, 8):
+        m = g.PANDA_LINK_MASSES[i - 1]
+        p0, p1 = segs[i]
+        com, I = _cylinder_inertia(m, 0.05, p0, p1)
+        out.append(f'  <link name="panda_link{i}">\n')
+        out.append(_inertial(m, com, I))
+        out.append(_capsule_visual(f"link{i}", p0, p1, radii[i], _WHITE))
+        out.append(_housing_visual(f"link{i}_joint", radii[i] + 0.004, 0.04))
+        out.append("  </link>\n")
+    for i in range(1, 8):
+        a, d, al = mdh[i - 1]
+        xyz, rpy = _joint_origin(a, d, al)
+        lo, hi = g.PANDA_JOINT_LIMITS[i - 1]
+        out.append(
+            f'  <joint name="panda_joint{i}" type="revolute">\n'
+            f'    <parent link="panda_link{i - 1}"/>\n    <child link="panda_link{i}"/>\n'
+            f'    <origin xyz="{_v(xyz)}" rpy="{_v(rpy)}"/>\n    <axis xyz="0 0 1"/>\n'
+            f'    <limit lower="{_f(lo)}" upper="{_f(hi)}" '
+            f'effort="{_f(g.PANDA_MAX_TORQUE[i - 1])}" velocity="{_f(g.PANDA_MAX_VELOCITY[i - 1])}"/>\n'
+            '    <dynamics damping="0.5"/>\n'
+            "  </joint>\n"
+        )
+        out.append(
+            f'  <transmission name="panda_tran{i}">\n'
+            '    <type>transmission_interface/SimpleTransmission</type>\n'
+            f'    <joint name="panda_joint{i}">\n'
+            '      <hardwareInterface>hardware_interface/EffortJointInterface</hardwareInterface>\n'
+            "    </joint>\n"
+            f'    <actuator name="panda_motor{i}">\n      <mechanicalReduction>1</mechanicalReduction>\n'
+            "    </actuator>\n  </transmission>\n"
+        )
+    # Flange link 8 (massless frame body).
+    out.append('  <link name="panda_link8"/>\n')
+    out.append(
+        '  <joint name="panda_joint8" type="fixed">\n'
+        '    <parent link="panda_link7"/>\n    <child link="panda_link8"/>\n'
+        f'    <origin xyz="0 0 {_f(g.PANDA_FLANGE_D)}" rpy="0 0 0"/>\n  </joint>\n'
+    )
+    out.append("</robot>\n")
+    return "".join(out)
+
+
+def _proximity(
+    *, compliant: bool, modulus: float | None = None, dissipation: float = 5.0,
+    mu: float = 0.5, resolution: float | None = None,
+) -> str:
+    """Drake URDF proximity properties (values as ``value`` attributes)."""
+    lines = ["      <drake:proximity_properties>\n"]
+    lines.append("        <drake:compliant_hydroelastic/>\n" if compliant else "        <drake:rigid_hydroelastic/>\n")
+    if compliant:
+        lines.append(f'        <drake:hydroelastic_modulus value="{_f(modulus)}"/>\n')
+    if resolution is not None:
+        lines.append(f'        <drake:mesh_resolution_hint value="{_f(resolution)}"/>\n')
+    lines.append(f'        <drake:hunt_crossley_dissipation value="{_f(dissipation)}"/>\n')
+    lines.append(f'        <drake:mu_dynamic value="{_f(mu)}"/>\n')
+    lines.append(f'        <drake:mu_static value="{_f(mu)}"/>\n')
+    lines.append("      </drake:proximity_properties>\n")
+    return "".join(lines)
+
+
+def _box_inertia(m: float, size) -> np.ndarray:
+    x, y, z = size
+    return np.diag([m * (y * y + z * z) / 12, m * (x * x + z * z) / 12, m * (x * x + y * y) / 12])
+
+
+def panda_hand_urdf() -> str:
+    hand_size = (0.06, 0.20, 0.07)
+    out = ['<?xml version="1.0"?>\n',
+           "<!-- Generated by mulsa_drake.modelgen: Panda hand with GelSight fingertips. -->\n",
+           '<robot name="panda_hand" xmlns:drake="http://drake.mit.edu">\n']
+    out.append('  <link name="panda_hand">\n')
+    out.append(_inertial(g.HAND_MASS, (0, 0, 0.035), _box_inertia(g.HAND_MASS, hand_size)))
+    out.append(
+        '    <visual name="hand_body">\n      <origin xyz="0 0 0.035"/>\n'
+        f'      <geometry><box size="{_v(hand_size)}"/></geometry>\n'
+        f'      <material name="hand_mat"><color rgba="{_WHITE}"/></material>\n    </visual>\n'
+        '    <visual name="hand_mount">\n      <origin xyz="0 0 0.005"/>\n'
+        '      <geometry><cylinder radius="0.04" length="0.01"/></geometry>\n'
+        f'      <material name="hand_mount_mat"><color rgba="{_DARK}"/></material>\n    </visual>\n'
+        '    <collision name="hand_collision">\n      <origin xyz="0 0 0.035"/>\n'
+        f'      <geometry><box size="{_v(hand_size)}"/></geometry>\n'
+        + _proximity(compliant=False, mu=0.5)
+        + "    </collision>\n"
+    )
+    out.append("  </link>\n")
+    # Tool centre point: the fingertip (pad) centre.
+    out.append(f'  <frame name="panda_hand_tcp" link="panda_hand" xyz="0 0 {_f(g.FINGERTIP_Z)}" rpy="0 0 0"/>\n')
+    fx, fy, fz = g.FINGER_SIZE
+    t = g.GEL_THICKNESS
+    # Sensing frame S in finger frame F: x_S = z_F, y_S = -x_F, z_S = -y_F.
+    R_FS = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
+    rpy_FS = _rpy_of(R_FS)
+    for side, yaw in (("left", 0.0), ("right", math.pi)):
+        link = f"panda_{side}finger"
+        out.append(f'  <link name="{link}">\n')
+        out.append(_inertial(g.FINGER_MASS, (0, t + fy / 2, fz / 2), _box_inertia(g.FINGER_MASS, g.FINGER_SIZE)))
+        out.append(
+            f'    <visual name="{side}_finger_body">\n'
+            f'      <origin xyz="0 {_f(t + fy / 2)} {_f(fz / 2)}"/>\n'
+            f'      <geometry><box size="{_v(g.FINGER_SIZE)}"/></geometry>\n'
+            f'      <material name="{side}_finger_mat"><color rgba="{_DARK}"/></material>\n    </visual>\n'
+            f'    <visual name="{side}_gel">\n'
+            f'      <origin xyz="0 {_f(t / 2)} {_f(g.PAD_CENTER_IN_FINGER_Z)}"/>\n'
+            f'      <geometry><box size="{_f(g.GEL_WIDTH)} {_f(t)} {_f(g.GEL_LENGTH)}"/></geometry>\n'
+            f'      <material name="{side}_gel_mat"><color rgba="0.75 0.78 0.85 1"/></material>\n'
+            "    </visual>\n"
+            f'    <collision name="{side}_finger_collision">\n'
+            f'      <origin xyz="0 {_f(t + fy / 2)} {_f(fz / 2)}"/>\n'
+            f'      <geometry><box size="{_v(g.FINGER_SIZE)}"/></geometry>\n'
+            + _proximity(compliant=False, mu=0.5)
+            + "    </collision>\n"
+            # The gel: a box 2H thick centred on the backing surface, so its pressure
+            # field rises from 0 at the gel surface (y = 0) to E at the backing
+            # (y = H): p = E * delta / H, the elastic-foundation law.
+            '    <collision name="gelsight_pad">\n'
+            f'      <origin xyz="0 {_f(t)} {_f(g.PAD_CENTER_IN_FINGER_Z)}"/>\n'
+            f'      <geometry><box size="{_f(g.GEL_WIDTH)} {_f(2 * t)} {_f(g.GEL_LENGTH)}"/></geometry>\n'
+            + _proximity(compliant=True, modulus=g.GEL_MODULUS, dissipation=g.GEL_DISSIPATION,
+                         mu=g.GEL_FRICTION, resolution=0.003)
+            + "    </collision>\n"
+        )
+        out.append("  </link>\n")
+        out.append(
+            f'  <frame name="gelsight_{side}" link="{link}" '
+            f'xyz="0 0 {_f(g.PAD_CENTER_IN_FINGER_Z)}" rpy="{_v(rpy_FS)}"/>\n'
+        )
+        j = 1 if side == "left" else 2
+        out.append(
+            f'  <joint name="panda_finger_joint{j}" type="prismatic">\n'
+            f'    <parent link="panda_hand"/>\n    <child link="{link}"/>\n'
+            f'    <origin xyz="0 0 {_f(g.FINGER_JOINT_Z)}" rpy="0 0 {_f(yaw)}"/>\n'
+            '    <axis xyz="0 1 0"/>\n'
+            f'    <limit lower="0" upper="{_f(g.FINGER_TRAVEL)}" effort="100" velocity="0.2"/>\n'
+            '    <dynamics damping="2.0"/>\n'
+            "  </joint>\n"
+            f'  <transmission name="panda_finger_tran{j}">\n'
+            '    <type>transmission_interface/SimpleTransmission</type>\n'
+            f'    <joint name="panda_finger_joint{j}">\n'
+            '      <hardwareInterface>hardware_interface/EffortJointInterface</hardwareInterface>\n'
+            "    </joint>\n"
+            f'    <actuator name="panda_finger_motor{j}">\n      <mechanicalReduction>1</mechanicalReduction>\n'
+            "    </actuator>\n  </transmission>\n"
+        )
+    out.append("</robot>\n")
+    return "".join(out)
+
+
+def _sdf_proximity(material: str) -> str:
+    if material == "sponge":
+        return (
+            "        <drake:proximity_properties>\n"
+            "          <drake:compliant_hydroelastic/>\n"
+            f"          <drake:hydroelastic_modulus>{_f(g.SPONGE_MODULUS)}</drake:hydroelastic_modulus>\n"
+            "          <drake:mesh_resolution_hint>0.01</drake:mesh_resolution_hint>\n"
+            f"          <drake:hunt_crossley_dissipation>{_f(g.SPONGE_DISSIPATION)}</drake:hunt_crossley_dissipation>\n"
+            "          <drake:mu_dynamic>0.8</drake:mu_dynamic>\n"
+            "          <drake:mu_static>0.8</drake:mu_static>\n"
+            "        </drake:proximity_properties>\n"
+        )
+    return (
+        "        <drake:proximity_properties>\n"
+        "          <drake:rigid_hydroelastic/>\n"
+        "          <drake:hunt_crossley_dissipation>2</drake:hunt_crossley_dissipation>\n"
+        "          <drake:mu_dynamic>0.4</drake:mu_dynamic>\n"
+        "          <drake:mu_static>0.4</drake:mu_static>\n"
+        "        </drake:proximity_properties>\n"
+    )
+
+
+def _sdf_box(box: g.Box) -> str:
+    pose = f"{_v(box.center)} 0 {_f(box.pitch)} 0"
+    geom = f"<geometry><box><size>{_v(box.size)}</size></box></geometry>"
+    return (
+        f'      <collision name="{escape(box.name)}">\n        <pose>{pose}</pose>\n'
+        f"        {geom}\n" + _sdf_proximity(box.material) + "      </collision>\n"
+        f'      <visual name="{escape(box.name)}_visual">\n        <pose>{pose}</pose>\n'
+        f"        {geom}\n"
+        f"        <material><diffuse>{_v(box.color)}</diffuse></material>\n      </visual>\n"
+    )
+
+
+def packing_base_sdf(base: str) -> str:
+    boxes = g.base_shell_boxes() + g.bump_boxes(base)
+    body = "".join(_sdf_box(b) for b in boxes)
+    return (
+        '<?xml version="1.0"?>\n'
+        f"<!-- Generated by mulsa_drake.modelgen: dense-packing base '{base}'. -->\n"
+        '<sdf version="1.9" xmlns:drake="http://drake.mit.edu">\n'
+        '  <model name="packing_base">\n'
+        '    <link name="packing_base">\n'
+        "      <inertial><mass>2.0</mass><inertia><ixx>0.01</ixx><iyy>0.01</iyy><izz>0.01</izz>"
+        "<ixy>0</ixy><ixz>0</ixz><iyz>0</iyz></inertia></inertial>\n"
+        f"{body}"
+        "    </link>\n"
+        "  </model>\n"
+        "</sdf>\n"
+    )
+
+
+def peg_sdf() -> str:
+    r, L, m = g.PEG_RADIUS, g.PEG_LENGTH, g.PEG_MASS
+    ixx = m * (3 * r * r + L * L) / 12
+    izz = m * r * r / 2
+    return (
+        '<?xml version="1.0"?>\n'
+        "<!-- Generated by mulsa_drake.modelgen: the printed cylinder peg (frame at its centre). -->\n"
+        '<sdf version="1.9" xmlns:drake="http://drake.mit.edu">\n'
+        '  <model name="peg">\n'
+        '    <link name="peg">\n'
+        f"      <inertial><mass>{_f(m)}</mass><inertia><ixx>{_f(ixx)}</ixx><iyy>{_f(ixx)}</iyy>"
+        f"<izz>{_f(izz)}</izz><ixy>0</ixy><ixz>0</ixz><iyz>0</iyz></inertia></inertial>\n"
+        '      <collision name="peg">\n'
+        f"        <geometry><cylinder><radius>{_f(r)}</radius><length>{_f(L)}</length></cylinder></geometry>\n"
+        "        <drake:proximity_properties>\n"
+        "          <drake:compliant_hydroelastic/>\n"
+        f"          <drake:hydroelastic_modulus>{_f(g.PEG_MODULUS)}</drake:hydroelastic_modulus>\n"
+        "          <drake:mesh_resolution_hint>0.008</drake:mesh_resolution_hint>\n"
+        "          <drake:hunt_crossley_dissipation>2</drake:hunt_crossley_dissipation>\n"
+        f"          <drake:mu_dynamic>{_f(g.PEG_FRICTION)}</drake:mu_dynamic>\n"
+        f"          <drake:mu_static>{_f(g.PEG_FRICTION)}</drake:mu_static>\n"
+        "        </drake:proximity_properties>\n"
+        "      </collision>\n"
+        '      <visual name="peg_visual">\n'
+        f"        <geometry><cylinder><radius>{_f(r)}</radius><length>{_f(L)}</length></cylinder></geometry>\n"
+        "        <material><diffuse>0.20 0.45 0.85 1</diffuse></material>\n"
+        "      </visual>\n"
+        "    </link>\n"
+        "  </model>\n"
+        "</sdf>\n"
+    )
+
+
+PACKAGE_XML = """<?xml version="1.0"?>
+<package format="2">
+  <name>mulsa_drake_models</name>
+  <version>0.1.0</version>
+  <description>Models for mulsa_drake: Panda with GelSight fingertips, dense-packing and pouring scenes.</description>
+  <maintainer email="mulsa@example.org">mulsa_drake</maintainer>
+  <license>BSD-3-Clause</license>
+</package>
+"""
+
+
+def generated_files() -> dict[str, str]:
+    """Relative path under models/ -> file text."""
+    files = {
+        "package.xml": PACKAGE_XML,
+        "panda/panda_arm.urdf": panda_arm_urdf(),
+        "panda/panda_hand_gelsight.urdf": panda_hand_urdf(),
+        "packing/peg.sdf": peg_sdf(),
+    }
+    for base in g.PRINTED_BASES:
+        files[f"packing/base_{base}.sdf"] = packing_base_sdf(base)
+    return files
+
+
+def write_all(models_dir: Path = MODELS_DIR) -> list[Path]:
+    written = []
+    for rel, text in generated_files().items():
+        path = models_dir / rel
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text)
+        written.append(path)
+    return written
+
+
+if __name__ == "__main__":
+    for p in write_all():
+        print(p)

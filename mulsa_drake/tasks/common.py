@@ -1,0 +1,174 @@
+"""Pieces shared by the tasks: held-object load, outcomes, closed-loop episodes."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.multibody.plant import ContactResults
+from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import DiagramBuilder, LeafSystem
+
+
+class HeldObjectLoad(LeafSystem):
+    """Net force (N, in W) the scene exerts on the held object (excluding the hand).
+
+    In a quasi-static grasp this is the extra load the gel pads carry beyond the
+    object's weight: what a person holding the object feels as "contact".
+    Input ``contact_results``; output ``force_W`` (3).
+    """
+
+    def __init__(self, plant, scene_graph, object_body_index, hand_body_indices):
+        super().__init__()
+        inspector = scene_graph.model_inspector()
+        self._body_of = {}
+        for gid in inspector.GetAllGeometryIds():
+            self._body_of[gid] = int(plant.GetBodyFromFrameId(inspector.GetFrameId(gid)).index())
+        self._object = int(object_body_index)
+        self._exclude = {int(b) for b in hand_body_indices}
+        self.DeclareAbstractInputPort("contact_results", AbstractValue.Make(ContactResults()))
+        self.DeclareVectorOutputPort("force_W", 3, self._calc)
+
+    def force(self, contact_results: ContactResults) -> np.ndarray:
+        f = np.zeros(3)
+        b, ex = self._object, self._exclude
+        for i in range(contact_results.num_hydroelastic_contacts()):
+            info = contact_results.hydroelastic_contact_info(i)
+            s = info.contact_surface()
+            bm, bn = self._body_of[s.id_M()], self._body_of[s.id_N()]
+            F = info.F_Ac_W().translational()
+            if bm == b and bn not in ex:
+                f += F
+            elif bn == b and bm not in ex:
+                f -= F
+        for i in range(contact_results.num_point_pair_contacts()):
+            info = contact_results.point_pair_contact_info(i)
+            ba, bb = int(info.bodyA_index()), int(info.bodyB_index())
+            F = info.contact_force()
+            if bb == b and ba not in ex:
+                f += F
+            elif ba == b and bb not in ex:
+                f -= F
+        return f
+
+    def _calc(self, context, output):
+        output.SetFromVector(self.force(self.get_input_port().Eval(context)))
+
+
+@dataclass
+class Outcome:
+    """How an episode ended."""
+
+    success: bool
+    reason: str  # "inserted", "poured", "excessive_force", "object_slipped", "timeout", ...
+    sim_time: float = 0.0  # s of simulated time
+    wall_time: float = 0.0  # s
+    info: dict = field(default_factory=dict)
+
+    @property
+    def real_time_factor(self) -> float:
+        return self.sim_time / self.wall_time if self.wall_time > 0 else float("nan")
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["real_time_factor"] = self.real_time_factor
+        return d
+
+
+def connect_policy(station, policy: LeafSystem):
+    """Closed-loop diagram: station + a policy whose input ports are named like
+    station outputs and whose ``action`` output drives the station's ``action``."""
+    builder = DiagramBuilder()
+    st = builder.AddNamedSystem("station", station.diagram)
+    pol = builder.AddNamedSystem("policy", policy)
+    for i in range(policy.num_input_ports()):
+        port = policy.get_input_port(i)
+        builder.Connect(st.GetOutputPort(port.get_name()), port)
+    builder.Connect(pol.GetOutputPort("action"), st.GetInputPort("action"))
+    for i in range(st.num_output_ports()):
+        builder.ExportOutput(st.get_output_port(i), st.get_output_port(i).get_name())
+    builder.ExportOutput(pol.GetOutputPort("action"), "policy.action")
+    diagram = builder.Build()
+    diagram.set_name("closed_loop")
+    return diagram
+
+
+@contextlib.contextmanager
+def native_stdout_silenced():
+    """Sends C-level stdout to /dev/null (OSQP, used by diff IK, prints on fd 1).
+
+    Python-level output is flushed first; stderr (progress bars) is untouched, so
+    ``--json`` output on stdout stays exactly one object.
+    """
+    sys.stdout.flush()
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, OSError, ValueError):  # e.g. captured by pytest or Jupyter
+        fd = 1
+    saved = os.dup(fd)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, fd)
+        yield
+    finally:
+        os.dup2(saved, fd)
+        os.close(saved)
+        os.close(devnull)
+
+
+class EpisodeLoop:
+    """Runs one closed-loop episode tick by tick, checking the task's end conditions.
+
+    ``task`` provides ``reset(station, context, seed)``, ``check(station, context)``
+    (-> Outcome | None) and ``time_limit(station)``.
+    """
+
+    def __init__(self, station, policy: LeafSystem, task):
+        self.station = station
+        self.policy = policy
+        self.task = task
+        self.diagram = connect_policy(station, policy)
+        self.simulator = Simulator(self.diagram)
+        self.context = self.simulator.get_mutable_context()
+
+    def station_context(self):
+        return self.station.diagram.GetMyMutableContextFromRoot(self.context)
+
+    def run(self, seed: int, *, on_tick=None, record_meshcat: bool = False) -> Outcome:
+        self.context.SetTime(0.0)
+        self.diagram.SetDefaultContext(self.context)
+        start = self.task.reset(self.station, self.context, seed)
+        if hasattr(self.policy, "reset"):
+            self.policy.reset(self.policy.GetMyMutableContextFromRoot(self.context), seed)
+        vis = self.station.visualizer
+        if record_meshcat and vis is not None:
+            vis.DeleteRecording()
+            vis.StartRecording(False)
+        self.simulator.Initialize()
+        period = 1.0 / self.station.scenario.policy_rate_hz
+        limit = self.task.time_limit(self.station)
+        wall0 = time.perf_counter()
+        outcome = None
+        k = 0
+        while outcome is None:
+            k += 1
+            t = k * period
+            with native_stdout_silenced():
+                self.simulator.AdvanceTo(t)
+            if on_tick is not None:
+                on_tick(self.context)
+            outcome = self.task.check(self.station, self.context)
+            if outcome is None and t >= limit - 1e-9:
+                outcome = Outcome(False, "timeout")
+        outcome.sim_time = self.context.get_time()
+        outcome.wall_time = time.perf_counter() - wall0
+        outcome.info.update(start)
+        if record_meshcat and vis is not None:
+            vis.StopRecording()
+            vis.PublishRecording()
+        return outcome

@@ -1,0 +1,345 @@
+"""Dense packing: the printed peg into a base with two walls and one of four bumps.
+
+Scene (frames: W world, B base at the pocket rim centre, T the TCP, O the held
+object). The pocket is 80 x 80 mm; a bump sits 20-40 mm below the rim and blocks
+the straight way down, each base in its own way (see ``mulsa_drake.geometry``):
+
+* ``hard_slanted``: a rigid 45 deg slope across the centre, a gap behind it (+x).
+  Pushing down jams the peg (excessive force); the response is to back off, move
+  +x along the slope past its end, and insert.
+* ``soft_slanted``: the same slope made of sponge (compliant, strongly
+  dissipative) with a hard step where the hard base has its gap. Pushing down
+  squeezes the sponge and inserts; moving +x lands on the hard step.
+* ``back_flat``: a flat shelf over the back half (+x). Response: move -x, insert.
+* ``left_flat``: a flat shelf over the left half (+y). Response: move -y, insert.
+
+So every response fails on some other base, hard and soft slanted feel alike at
+first contact (they differ in sound), the two flat bumps tilt the peg in the
+grasp about different axes (touch tells them apart), and the walls hide the bump
+from the camera once the peg is inside.
+
+Actions: (x, y, z) in {-1, 0, 1}^3, 0.5 mm per 10 Hz tick by default.
+Success: the peg tip at least ``INSERTION_DEPTH`` below the rim inside the pocket.
+Failure: excessive force on the peg, the peg slipping or tilting (> 10 deg) in the
+grasp, or timeout.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.geometry import Box as BoxShape
+from pydrake.geometry import AddContactMaterial, AddRigidHydroelasticProperties, ProximityProperties
+from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.multibody.plant import CoulombFriction
+from pydrake.systems.framework import LeafSystem
+
+from mulsa_drake import geometry as g
+from mulsa_drake.control.arm import solve_tcp_ik
+from mulsa_drake.control.cartesian import ActionSpace
+from mulsa_drake.paths import model_url
+from mulsa_drake.tasks.common import HeldObjectLoad, Outcome
+
+# TCP orientation during the task: pointing down, fingers closing along W's y.
+R_WT_DOWN = RotationMatrix(np.diag([1.0, -1.0, -1.0]))
+GRIP_PRELOAD = 0.0010  # m the pads start pressed into the object
+
+
+@dataclass
+class PackingScene:
+    """Handles of the packing scene in the plant."""
+
+    base_name: str
+    base_instance: object
+    base_body: object
+    object_instance: object
+    object_body: object
+    X_WB: RigidTransform  # pocket rim centre
+    X_TO: RigidTransform  # held object in the TCP frame at grasp
+    held_object_mass: float
+    object_radius: float
+    object_half_length: float
+    insertion_depth: float
+    pocket_half: float
+
+
+def add_scene(plant, parser, scenario) -> PackingScene:
+    """Adds the table, the base for ``scenario.packing.base`` and the peg."""
+    base = scenario.packing.base
+    if base == "real_objects":
+        raise ValueError("packing base 'real_objects' is not available yet; "
+                         f"allowed: {', '.join(g.PRINTED_BASES)}")
+    _add_table(plant)
+    base_instance = parser.AddModels(url=model_url(f"packing/base_{base}.sdf"))[0]
+    base_body = plant.GetBodyByName("packing_base", base_instance)
+    X_WB = RigidTransform([g.BASE_POSITION_W[0], g.BASE_POSITION_W[1], g.BASE_RIM_HEIGHT])
+    plant.WeldFrames(plant.world_frame(), base_body.body_frame(), X_WB)
+    peg_instance = parser.AddModels(url=model_url("packing/peg.sdf"))[0]
+    peg_body = plant.GetBodyByName("peg", peg_instance)
+    X_TO = RigidTransform([0.0, 0.0, g.PEG_LENGTH / 2 - g.PEG_GRASP_FROM_TOP])
+    return PackingScene(
+        base_name=base, base_instance=base_instance, base_body=base_body,
+        object_instance=peg_instance, object_body=peg_body, X_WB=X_WB, X_TO=X_TO,
+        held_object_mass=g.PEG_MASS, object_radius=g.PEG_RADIUS,
+        object_half_length=g.PEG_LENGTH / 2, insertion_depth=g.INSERTION_DEPTH,
+        pocket_half=g.POCKET_HALF,
+    )
+
+
+def _add_table(plant) -> None:
+    props = ProximityProperties()
+    AddRigidHydroelasticProperties(props)
+    AddContactMaterial(friction=CoulombFriction(0.5, 0.5), properties=props)
+    X = RigidTransform([0.4, 0.0, -0.025])
+    plant.RegisterCollisionGeometry(plant.world_body(), X, BoxShape(1.4, 1.2, 0.05), "table", props)
+    plant.RegisterVisualGeometry(plant.world_body(), X, BoxShape(1.4, 1.2, 0.05), "table_visual",
+                                 np.array([0.72, 0.60, 0.45, 1.0]))
+
+
+def action_space(scenario) -> ActionSpace:
+    s = scenario.packing.step
+    return ActionSpace(
+        names=["x", "y", "z"], step_plus=[s, s, s], step_minus=[s, s, s],
+        lower=[-0.08, -0.08, -0.25], upper=[0.08, 0.08, 0.10],
+    )
+
+
+def add_task_systems(builder, plant, scene_graph, scene: PackingScene, scenario, systems) -> None:
+    """Adds the held-object load (``peg.force_W``, privileged) to the station."""
+    hand_bodies = [b for b in plant.GetBodyIndices(plant.GetModelInstanceByName("panda_hand"))]
+    load = builder.AddNamedSystem(
+        "object_load", HeldObjectLoad(plant, scene_graph, scene.object_body.index(), hand_bodies)
+    )
+    builder.Connect(plant.get_contact_results_output_port(), load.get_input_port())
+    builder.ExportOutput(load.get_output_port(), "object.force_W")
+    systems["object_load"] = load
+
+
+# --------------------------------------------------------------------------------------
+# Episodes
+
+
+def pocket_centre_W(scene: PackingScene) -> np.ndarray:
+    return scene.X_WB.translation().copy()
+
+
+def object_tip_W(scene: PackingScene, X_WO: RigidTransform) -> np.ndarray:
+    """The held object's lower end (its +z end, which points down in the grasp)."""
+    return X_WO @ np.array([0.0, 0.0, scene.object_half_length])
+
+
+class PackingTask:
+    """Episode start, end conditions and metrics of dense packing."""
+
+    def __init__(self, scenario):
+        self.params = scenario.packing
+
+    def time_limit(self, station) -> float:
+        return self.params.time_limit
+
+    def start_pose(self, station, seed: int) -> tuple[RigidTransform, dict]:
+        """Random TCP start pose above the pocket, from ``seed``."""
+        if seed < 0:
+            raise ValueError(f"seed must be a non-negative integer, got {seed}")
+        rng = np.random.default_rng([seed, 1])
+        scene = station.scene
+        r = self.params.start_xy_range
+        dxy = rng.uniform(-r, r, size=2)
+        h = rng.uniform(*self.params.start_height_range)
+        p_tip = pocket_centre_W(scene) + np.array([dxy[0], dxy[1], h])
+        p_WT = p_tip - R_WT_DOWN @ (scene.X_TO @ np.array([0.0, 0.0, scene.object_half_length]))
+        return RigidTransform(R_WT_DOWN, p_WT), {"start_offset_xy": dxy.tolist(), "start_height": float(h)}
+
+    def reset(self, station, root_context, seed: int) -> dict:
+        """Puts the arm, the grasped peg and the controllers at the episode start."""
+        X_WT, info = self.start_pose(station, seed)
+        set_grasped_start(station, root_context, X_WT)
+        info["seed"] = seed
+        info["base"] = station.scene.base_name
+        return info
+
+    def measure(self, station, root_context) -> dict:
+        plant, scene = station.plant, station.scene
+        pctx = plant.GetMyContextFromRoot(root_context)
+        X_WO = plant.EvalBodyPoseInWorld(pctx, scene.object_body)
+        X_WT = station.tcp_frame().CalcPoseInWorld(pctx)
+        tip = object_tip_W(scene, X_WO)
+        rim = scene.X_WB.translation()
+        X_TO = X_WT.inverse() @ X_WO
+        slip = np.linalg.norm(X_TO.translation() - scene.X_TO.translation())
+        tilt = float(np.degrees(np.arccos(np.clip(X_TO.rotation().matrix()[2, 2], -1, 1))))
+        force = station.diagram.GetOutputPort("object.force_W").Eval(
+            station.diagram.GetMyContextFromRoot(root_context))
+        return {
+            "depth": float(rim[2] - tip[2]),
+            "tip_offset_xy": (tip[:2] - rim[:2]).tolist(),
+            "slip": float(slip),
+            "tilt_deg": tilt,
+            "force": float(np.linalg.norm(force)),
+        }
+
+    def check(self, station, root_context) -> Outcome | None:
+        m = self.measure(station, root_context)
+        scene = station.scene
+        inside = max(abs(v) for v in m["tip_offset_xy"]) < scene.pocket_half
+        if m["force"] > self.params.force_limit:
+            return Outcome(False, "excessive_force", info=m)
+        if m["slip"] > self.params.slip_limit:
+            return Outcome(False, "object_slipped", info=m)
+        if m["tilt_deg"] > self.params.tilt_limit_deg:
+            return Outcome(False, "object_tilted", info=m)
+        if inside and m["depth"] >= scene.insertion_depth:
+            return Outcome(True, "inserted", info=m)
+        return None
+
+
+def set_grasped_start(station, root_context, X_WT: RigidTransform) -> np.ndarray:
+    """Arm at the IK solution for X_WT, fingers closed on the object, controllers synced."""
+    plant, scene = station.plant, station.scene
+    pctx = plant.GetMyMutableContextFromRoot(root_context)
+    q = solve_tcp_ik(station.control_model, X_WT, np.asarray(g.PANDA_READY_Q))
+    plant.SetPositions(pctx, station.arm, q)
+    plant.SetVelocities(pctx, station.arm, np.zeros(7))
+    w = scene.object_radius - GRIP_PRELOAD
+    plant.SetPositions(pctx, station.hand, np.array([w, w]))
+    plant.SetVelocities(pctx, station.hand, np.zeros(2))
+    X_WT_actual = station.tcp_frame().CalcPoseInWorld(pctx)
+    plant.SetFreeBodyPose(pctx, scene.object_body, X_WT_actual @ scene.X_TO)
+    plant.SetFreeBodySpatialVelocity(pctx, scene.object_body, _zero_velocity())
+    station.command.set_start_pose(station.command.GetMyMutableContextFromRoot(root_context), X_WT_actual)
+    station.diff_ik.set_initial_position(station.diff_ik.GetMyMutableContextFromRoot(root_context), q)
+    return q
+
+
+def _zero_velocity():
+    from pydrake.multibody.math import SpatialVelocity
+
+    return SpatialVelocity(np.zeros(3), np.zeros(3))
+
+
+# --------------------------------------------------------------------------------------
+# Scripted policies: the expert and the single responses it is built from.
+
+RESPONSES = ("push", "avoid_back", "avoid_front", "avoid_right")
+EXPERT_RESPONSE = {
+    "soft_slanted": "push",  # squeeze the sponge
+    "hard_slanted": "avoid_back",  # slide +x along the slope past its end
+    "back_flat": "avoid_front",  # the shelf is at the back: move -x
+    "left_flat": "avoid_right",  # the shelf is on the left: move -y
+}
+_SHIFT = {"avoid_back": (1, 0), "avoid_front": (-1, 0), "avoid_right": (0, -1)}
+
+ALIGN, DESCEND, BACK_OFF, SHIFT, INSERT = range(5)
+
+
+class ScriptedPackingPolicy(LeafSystem):
+    """A person's packing strategy as a 10 Hz state machine.
+
+    Align the peg above the pocket centre (from where the base is seen), descend
+    until contact is felt (the load the grasp carries rises above
+    ``contact_threshold``), then respond: ``push`` keeps descending (squeezes a
+    soft bump); ``avoid_*`` backs off 2 mm and shifts ``shift`` (20 mm) in its
+    direction before inserting. ``response=None`` picks the expert's response for
+    the base (the expert knows the base, as the paper's demonstrators did), and
+    ``react=False`` ignores contact entirely (the blind straight-down policy).
+
+    DART-style variation (seeded): the alignment target is perturbed by up to
+    ``align_noise`` and with probability ``noise_prob`` a tick's action is
+    replaced by a random one during alignment and insertion.
+
+    Inputs ``panda.tcp_pose_measured``, ``object.force_W``; output ``action`` (3).
+    State (abstract): phase, counters, target and RNG state.
+    """
+
+    def __init__(self, scene: PackingScene, *, response: str | None = None, react: bool = True,
+                 rate_hz: float = 10.0, step: float = 5e-4, contact_threshold: float = 2.0,
+                 shift: float = g.RESPONSE_SHIFT, align_noise: float = 0.0008, noise_prob: float = 0.05,
+                 approach_clearance: float = 0.008):
+        super().__init__()
+        if response is None:
+            if scene.base_name not in EXPERT_RESPONSE:
+                raise ValueError(f"no expert response for base {scene.base_name!r}")
+            response = EXPERT_RESPONSE[scene.base_name]
+        if response not in RESPONSES:
+            raise ValueError(f"unknown response {response!r}; allowed: {', '.join(RESPONSES)}")
+        self.response = response
+        self._react = react
+        self._step = step
+        self._threshold = contact_threshold
+        self._shift_ticks = int(round(shift / step))
+        self._align_noise = align_noise
+        self._noise_prob = noise_prob
+        self._approach_clearance = approach_clearance
+        self._p_target = pocket_centre_W(scene)
+        self._p_TTip = scene.X_TO @ np.array([0.0, 0.0, scene.object_half_length])
+        self.DeclareAbstractInputPort("panda.tcp_pose_measured", AbstractValue.Make(RigidTransform()))
+        self.DeclareVectorInputPort("object.force_W", 3)
+        self._mem = self.DeclareAbstractState(AbstractValue.Make(self._initial_memory(0)))
+        self._action = self.DeclareDiscreteState(3)
+        self.DeclarePeriodicUnrestrictedUpdateEvent(1.0 / rate_hz, 0.0, self._update)
+        self.DeclareStateOutputPort("action", self._action)
+
+    def _initial_memory(self, seed: int) -> dict:
+        rng = np.random.default_rng([seed, 2])
+        return {
+            "phase": ALIGN, "count": 0,
+            "target_xy": self._p_target[:2] + rng.uniform(-self._align_noise, self._align_noise, 2),
+            "rng": rng.bit_generator.state, "baseline": None,
+        }
+
+    def reset(self, context, seed: int) -> None:
+        context.get_mutable_abstract_state(int(self._mem)).set_value(self._initial_memory(seed))
+        context.get_mutable_discrete_state(self._action).SetFromVector(np.zeros(3))
+
+    def _update(self, context, state):
+        mem = dict(context.get_abstract_state(int(self._mem)).get_value())
+        rng = np.random.default_rng()
+        rng.bit_generator.state = mem["rng"]
+        X_WT = self.get_input_port(0).Eval(context)
+        force = self.get_input_port(1).Eval(context)
+        load = float(np.linalg.norm(force))
+        p_tcp = X_WT.translation()
+        a = np.zeros(3)
+        phase = mem["phase"]
+        err = mem["target_xy"] - p_tcp[:2]
+        if phase == ALIGN:
+            a[:2] = np.where(np.abs(err) > 0.6 * self._step, np.sign(err), 0.0)
+            # Descend at the same time while the tip is well above the rim.
+            tip_height = (X_WT @ self._p_TTip)[2] - self._p_target[2]
+            if tip_height > self._approach_clearance:
+                a[2] = -1
+            if not a[:2].any():
+                phase = DESCEND
+        if phase == DESCEND:
+            a[2] = -1
+            if self._react and load > self._threshold:
+                phase = INSERT if self.response == "push" else BACK_OFF
+                mem["count"] = 0
+        if phase == BACK_OFF:
+            a[:] = 0
+            a[2] = 1
+            mem["count"] += 1
+            if mem["count"] >= 4:
+                phase, mem["count"] = SHIFT, 0
+        if phase == SHIFT:
+            dx, dy = _SHIFT[self.response]
+            a[:] = [dx, dy, 0]
+            mem["count"] += 1
+            if mem["count"] >= self._shift_ticks:
+                phase = INSERT
+        elif phase == INSERT:
+            a[:] = [0, 0, -1]
+        if phase in (ALIGN, INSERT) and rng.random() < self._noise_prob:
+            a[:2] = rng.integers(-1, 2, size=2)
+        mem["phase"] = phase
+        mem["rng"] = rng.bit_generator.state
+        state.get_mutable_abstract_state(int(self._mem)).set_value(mem)
+        state.get_mutable_discrete_state(self._action).SetFromVector(a)
+
+
+def make_expert(station, **kw) -> ScriptedPackingPolicy:
+    """The scripted expert for the station's base (stands in for the human demos)."""
+    return ScriptedPackingPolicy(station.scene, rate_hz=station.scenario.policy_rate_hz,
+                                 step=station.scenario.packing.step, **kw)

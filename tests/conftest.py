@@ -1,0 +1,25 @@
+"""Shared fixtures: built stations are reused across tests (building is cheap,
+but a station can only be wired into one closed loop, so loops are cached)."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+
+@pytest.fixture(scope="session")
+def packing_scenario_factory():
+    from mulsa_drake.config import Scenario
+
+    def make(base: str = "hard_slanted", camera: bool = False, **packing):
+        sc = Scenario()
+        sc.packing.base = base
+        sc.camera.enabled = camera
+        for k, v in packing.items():
+            setattr(sc.packing, k, v)
+        return sc.validate()
+
+    return make

@@ -1,0 +1,97 @@
+"""The shipped models: generated from mulsa_drake.geometry, parse offline, match the Panda data."""
+
+import math
+
+import numpy as np
+import pytest
+from pydrake.math import RigidTransform, RotationMatrix
+from pydrake.multibody.parsing import Parser
+from pydrake.multibody.plant import MultibodyPlant
+
+from mulsa_drake import geometry as g
+from mulsa_drake import modelgen
+from mulsa_drake.paths import add_model_packages, model_url, models_dir
+
+
+def test_committed_models_match_generator():
+    for rel, text in modelgen.generated_files().items():
+        path = models_dir() / rel
+        assert path.is_file(), f"{rel} missing: run python -m mulsa_drake.modelgen"
+        assert path.read_text() == text, f"{rel} is stale: run python -m mulsa_drake.modelgen"
+
+
+def _panda_plant():
+    plant = MultibodyPlant(0.0)
+    parser = Parser(plant)
+    add_model_packages(parser.package_map())
+    arm = parser.AddModels(url=model_url("panda/panda_arm.urdf"))[0]
+    hand = parser.AddModels(url=model_url("panda/panda_hand_gelsight.urdf"))[0]
+    plant.WeldFrames(plant.world_frame(), plant.GetFrameByName("panda_link0"))
+    plant.WeldFrames(plant.GetFrameByName("panda_link8"), plant.GetFrameByName("panda_hand"),
+                     RigidTransform(RotationMatrix.MakeZRotation(g.HAND_YAW_ON_FLANGE)))
+    plant.Finalize()
+    return plant, arm, hand
+
+
+def test_panda_kinematics_limits_and_masses():
+    plant, arm, hand = _panda_plant()
+    assert plant.num_positions(arm) == 7 and plant.num_positions(hand) == 2
+    lo, hi = plant.GetPositionLowerLimits(), plant.GetPositionUpperLimits()
+    for i, (l, h) in enumerate(g.PANDA_JOINT_LIMITS):
+        assert lo[i] == pytest.approx(l) and hi[i] == pytest.approx(h)
+    assert lo[7:] == pytest.approx([0, 0]) and hi[7:] == pytest.approx([g.FINGER_TRAVEL] * 2)
+    for i, m in enumerate(g.PANDA_LINK_MASSES):
+        assert plant.GetBodyByName(f"panda_link{i + 1}").default_mass() == pytest.approx(m)
+    for i in range(7):
+        joint = plant.GetJointByName(f"panda_joint{i + 1}")
+        assert joint.velocity_upper_limits()[0] == pytest.approx(g.PANDA_MAX_VELOCITY[i])
+        act = plant.GetJointActuatorByName(f"panda_motor{i + 1}")
+        assert act.effort_limit() == pytest.approx(g.PANDA_MAX_TORQUE[i])
+    # Inertias are physically valid (triangle inequality holds for all links).
+    ctx = plant.CreateDefaultContext()
+    for i in range(1, 8):
+        M = plant.GetBodyByName(f"panda_link{i}").CalcSpatialInertiaInBodyFrame(ctx)
+        assert M.IsPhysicallyValid()
+    # Ready pose: the flange of a real Panda sits at (0.307, 0, 0.590) m pointing down.
+    plant.SetPositions(ctx, arm, np.array(g.PANDA_READY_Q))
+    X_WF = plant.GetFrameByName("panda_link8").CalcPoseInWorld(ctx)
+    assert X_WF.translation() == pytest.approx([0.3069, 0.0, 0.5903], abs=2e-3)
+    assert X_WF.rotation().matrix()[:, 2] == pytest.approx([0, 0, -1], abs=1e-6)
+    X_WT = plant.GetFrameByName("panda_hand_tcp").CalcPoseInWorld(ctx)
+    assert X_WF.translation()[2] - X_WT.translation()[2] == pytest.approx(g.FINGERTIP_Z)
+
+
+def test_gelsight_pads_and_sensing_frames():
+    plant, arm, hand = _panda_plant()
+    ctx = plant.CreateDefaultContext()
+    plant.SetPositions(ctx, arm, np.array(g.PANDA_READY_Q))
+    plant.SetPositions(ctx, hand, np.array([0.02, 0.02]))
+    X_L = plant.GetFrameByName("gelsight_left").CalcPoseInWorld(ctx)
+    X_R = plant.GetFrameByName("gelsight_right").CalcPoseInWorld(ctx)
+    # The two gel surfaces face each other, 2 x 20 mm apart, normals (+z) pointing inwards.
+    gap = X_R.translation() - X_L.translation()
+    assert np.linalg.norm(gap) == pytest.approx(0.04, abs=1e-6)
+    assert X_L.rotation().matrix()[:, 2] == pytest.approx(gap / np.linalg.norm(gap), abs=1e-5)
+    assert X_R.rotation().matrix()[:, 2] == pytest.approx(-gap / np.linalg.norm(gap), abs=1e-5)
+    # +x points along the finger towards the tip (down at the ready pose).
+    assert X_L.rotation().matrix()[:, 0] == pytest.approx([0, 0, -1], abs=1e-5)
+
+
+def test_packing_bases_parse_offline():
+    for base in g.PRINTED_BASES:
+        plant = MultibodyPlant(0.001)
+        parser = Parser(plant)
+        add_model_packages(parser.package_map())
+        parser.AddModels(url=model_url(f"packing/base_{base}.sdf"))
+        parser.AddModels(url=model_url("packing/peg.sdf"))
+        plant.Finalize()
+        assert plant.GetBodyByName("peg").default_mass() == pytest.approx(g.PEG_MASS)
+
+
+def test_slope_geometry_is_45_degrees():
+    box = [b for b in g.bump_boxes("hard_slanted") if b.name == "bump_slope"][0]
+    assert box.pitch == pytest.approx(math.pi / 4)
+    # The slope's top edge midpoint lies on z = -(SLOPE_OFFSET + x).
+    R = RotationMatrix.MakeYRotation(box.pitch).matrix()
+    top_mid = np.array(box.center) + R @ np.array([0, 0, box.size[2] / 2])
+    assert top_mid[2] == pytest.approx(-(g.SLOPE_OFFSET + top_mid[0]))
