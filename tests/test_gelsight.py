@@ -134,6 +134,29 @@ def test_tactile_image_changes_only_around_the_contact(sphere_runs, sphere_scene
     assert diff[inside].max() > 40
 
 
+@pytest.mark.parametrize("variant", [
+    dict(pad_on_body=True), dict(pad_registered_last=True), dict(indenter_hydroelastic=False)])
+def test_pad_side_body_and_point_contact_fallback(variant):
+    """Pad on a (welded) body, pad as id_N of the contact surface, and Drake's point-contact
+    fallback all give the same force-consistent pressure and wrench."""
+    scene = build_press_scene("sphere", config=CFG, **variant)
+    ctx, sctx = _settle(scene, 5.0)
+    cr = scene.plant.get_contact_results_output_port().Eval(
+        scene.plant.GetMyContextFromRoot(ctx))
+    pad = scene.sensor.pad_geometry_id
+    if variant.get("indenter_hydroelastic", True):
+        surface = cr.hydroelastic_contact_info(0).contact_surface()
+        expected = surface.id_N() if variant.get("pad_registered_last") else surface.id_M()
+        assert expected == pad
+    else:
+        assert cr.num_hydroelastic_contacts() == 0 and cr.num_point_pair_contacts() == 1
+    frame = scene.sensor.get_frame(sctx)
+    integral = float(frame.pressure.sum(dtype=np.float64)) * _pixel_area_m2()
+    assert integral == pytest.approx(5.0, rel=0.05)
+    assert frame.wrench[5] == pytest.approx(-5.0, rel=0.02)
+    assert frame.markers[..., 2].min() < -0.1
+
+
 # ------------------------------------------------------------------------------- 3. shear
 @pytest.fixture(scope="module")
 def shear_runs():
@@ -403,3 +426,4 @@ def test_other_resolution_and_rate():
     integral = float(frame.pressure.sum(dtype=np.float64)) * (0.15e-3) ** 2
     assert integral == pytest.approx(5.0, rel=0.05)
     assert scene.sensor.get_marker_displacement_output_port().size() == 5 * 7 * 3
+

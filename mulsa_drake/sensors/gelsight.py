@@ -242,12 +242,17 @@ class GelSightSensor(LeafSystem):
 
     def render_timed(self, context, timings: dict) -> GelSightFrame:
         """Renders a frame from the current inputs, accumulating stage times in `timings`
-        ('extract', 'rasterise', 'shading', seconds). For benchmarks; not used by the update."""
+        ('extract', 'rasterise', 'shading' (incl. the full-resolution pressure map), seconds).
+        For benchmarks; the periodic update does the same work untimed."""
         t0 = time.perf_counter()
         contacts = self.pad_contacts(context)
         timings["extract"] = timings.get("extract", 0.0) + time.perf_counter() - t0
         t = context.get_time()
-        return self.renderer.render(contacts, int(round(t / self._period)), t, timings)
+        frame = self.renderer.render(contacts, int(round(t / self._period)), t, timings)
+        t1 = time.perf_counter()
+        _ = frame.pressure
+        timings["shading"] = timings.get("shading", 0.0) + time.perf_counter() - t1
+        return frame
 
     # ----------------------------------------------------------------------------- outputs
     def _calc_image(self, context, value):

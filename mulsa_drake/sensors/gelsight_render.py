@@ -14,6 +14,7 @@ centre is the sensing-frame origin So.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import time
 from dataclasses import dataclass
@@ -214,8 +215,8 @@ class GelSightFrame(_Immutable):
 
     image: np.ndarray
     """(H, W, 3) uint8 RGB tactile image."""
-    pressure: np.ndarray
-    """(H, W) float32 contact pressure, Pa, on the image grid."""
+    pressure_coarse: np.ndarray
+    """(H / s, W / s) float32 contact pressure, Pa, on the internal grid (s = pressure_scale)."""
     markers: np.ndarray
     """(rows, cols, 3) float64 marker displacement [u_x, u_y, u_z] in S, mm (u_z < 0: in)."""
     wrench: np.ndarray
@@ -231,6 +232,23 @@ class GelSightFrame(_Immutable):
     """Cross-check: sum(p H / E) / sum(geometric depth) over pressed surface vertices."""
     field_force_ratio: float = float("nan")
     """Integral of the reported hydroelastic pressure field / solver normal force (all patches)."""
+    pressure_scale: int = 1
+    """Image pixels per internal-grid pixel (GelSightConfig.internal_scale)."""
+
+    @functools.cached_property
+    def pressure(self) -> np.ndarray:
+        """(H, W) float32 contact pressure, Pa, on the image grid: the internal grid upsampled
+        bilinearly (computed on first use, e.g. when the pressure_map port is evaluated)."""
+        s, pc = self.pressure_scale, self.pressure_coarse
+        if s == 1:
+            return pc
+        h, w = pc.shape
+        if not pc.any():
+            out = np.zeros((h * s, w * s), np.float32)
+        else:
+            out = cv2.resize(pc, (w * s, h * s), interpolation=cv2.INTER_LINEAR)
+        out.setflags(write=False)
+        return out
 
 
 def _splitmix64(x: int) -> int:
@@ -378,7 +396,7 @@ class GelSightRenderer:
             bank = rng.standard_normal(shape, dtype=np.float32) * np.float32(
                 cfg.noise_sigma * 255.0)
             self._noise_bank = np.rint(bank).astype(np.int16)
-        self._zero_pressure = np.zeros((self.H, self.W), np.float32)
+        self._zero_pressure = np.zeros((self.Hc, self.Wc), np.float32)
         self._zero_pressure.setflags(write=False)
 
     # ----------------------------------------------------------------------------- setup
@@ -432,25 +450,44 @@ class GelSightRenderer:
                 cov /= 16.0
                 stamps[iy, ix] = np.rint(256.0 * (1.0 - self.config.marker_darkness * cov))
         self._stamp_keep = np.repeat(stamps.reshape(q * q, -1), nch, axis=1)  # (q*q, k*nch)
-        self._stamp_off = ((oy * self.W + ox)[:, None] * nch + np.arange(nch)).ravel()
+        self._stamp_ox, self._stamp_oy, self._stamp_nch = ox, oy, nch
+        self._stamp_off = self._stamp_offsets(self.W)
         self._stamp_half = half
 
-    def _stamp_markers(self, img16: np.ndarray, centres: np.ndarray) -> None:
-        """Darkens anti-aliased disks of radius marker_radius_mm at `centres` (N, 2) (col, row)
-        in place: I <- I (1 - darkness * coverage). Centres are clamped into the image."""
-        cfg = self.config
-        if not cfg.draw_markers or cfg.marker_darkness <= 0:
-            return
+    def _stamp_offsets(self, width: int) -> np.ndarray:
+        nch = self._stamp_nch
+        return ((self._stamp_oy * width + self._stamp_ox)[:, None] * nch
+                + np.arange(nch)).ravel()
+
+    def _clamped_centres(self, centres: np.ndarray) -> np.ndarray:
         h = self._stamp_half
         c = np.empty_like(centres)
         np.clip(centres[:, 0], h, self.W - 1 - h, out=c[:, 0])
         np.clip(centres[:, 1], h, self.H - 1 - h, out=c[:, 1])
+        return c
+
+    def _stamp_keys(self, centres: np.ndarray):
+        """Integer pixel (N, 2) and sub-pixel bin (N, 2) that select each marker's stamp."""
+        c = self._clamped_centres(centres)
         ic = np.rint(c)
+        qi = np.clip(((c - ic + 0.5) * _STAMP_Q).astype(np.int64), 0, _STAMP_Q - 1)
+        return ic.astype(np.int64), qi
+
+    def _stamp_markers(self, img16: np.ndarray, centres: np.ndarray,
+                       origin: tuple[int, int] = (0, 0)) -> None:
+        """Darkens anti-aliased disks of radius marker_radius_mm at `centres` (N, 2) (col, row,
+        full-image pixels) in place: I <- I (1 - darkness * coverage). `img16` may be a block
+        of the image whose top-left pixel is `origin` (row, col); every footprint must lie in
+        it. Centres are clamped into the image."""
+        cfg = self.config
+        if not cfg.draw_markers or cfg.marker_darkness <= 0 or len(centres) == 0:
+            return
+        ic, qi = self._stamp_keys(centres)
         q = _STAMP_Q
-        qi = np.clip(((c - ic + 0.5) * q).astype(np.int64), 0, q - 1)
-        ic = ic.astype(np.int64)
-        base = (ic[:, 1] * self.W + ic[:, 0]) * img16.shape[2]
-        flat = (base[:, None] + self._stamp_off[None, :]).ravel()
+        width = img16.shape[1]
+        off = self._stamp_off if width == self.W else self._stamp_offsets(width)
+        base = ((ic[:, 1] - origin[0]) * width + (ic[:, 0] - origin[1])) * img16.shape[2]
+        flat = (base[:, None] + off[None, :]).ravel()
         view = img16.reshape(-1)
         vals = np.take(view, flat).astype(np.int32)
         vals *= self._stamp_keep[qi[:, 1] * q + qi[:, 0]].ravel()
@@ -466,22 +503,24 @@ class GelSightRenderer:
         ox = (h >> 32) % (self._noise_pad + 1)
         return self._noise_bank[b, oy:oy + self.H, ox:ox + self.W]
 
-    def _compose(self, img16: np.ndarray, sample_index: int) -> np.ndarray:
-        noise = self._noise_window(sample_index)
+    @staticmethod
+    def _compose(img16: np.ndarray, noise: np.ndarray | None) -> np.ndarray:
+        """Adds sensor noise and saturates to uint8."""
         if noise is None:
-            return cv2.add(img16, np.zeros_like(img16), dtype=cv2.CV_8U)
+            return np.clip(img16, 0, 255).astype(np.uint8)
         return cv2.add(img16, noise, dtype=cv2.CV_8U)
 
     # ----------------------------------------------------------------------------- render
     def no_contact_frame(self, sample_index: int = 0, t: float = float("nan"),
                          wrench: np.ndarray | None = None) -> GelSightFrame:
-        img = self._compose(self._ref16, sample_index)
+        img = self._compose(self._ref16, self._noise_window(sample_index))
         img.setflags(write=False)
         m = self._zero_markers.copy()
         m.setflags(write=False)
         w = np.zeros(6) if wrench is None else np.asarray(wrench, float).copy()
         w.setflags(write=False)
-        return GelSightFrame(image=img, pressure=self._zero_pressure, markers=m, wrench=w,
+        return GelSightFrame(image=img, pressure_coarse=self._zero_pressure,
+                             pressure_scale=self.s, markers=m, wrench=w,
                              sample_index=int(sample_index), time=t)
 
     def _contact_fields(self, contacts: list[PadContact]):
@@ -563,6 +602,16 @@ class GelSightRenderer:
             tau *= scale[None]
         return tau
 
+    def _compose_contact(self, d16, markers, sample_index):
+        """Upsamples the shading change, adds the background, draws the
+        markers at their displaced positions and adds the noise (whole image: measured faster
+        than recomputing only a region of interest at these sizes)."""
+        up = (lambda a: a) if self.s == 1 else (
+            lambda a: cv2.resize(a, (self.W, self.H), interpolation=cv2.INTER_LINEAR))
+        img16 = cv2.add(self._bg16, up(d16))
+        self._stamp_markers(img16, self._marker_px(markers))
+        return self._compose(img16, self._noise_window(sample_index))
+
     def render(self, contacts: list[PadContact], sample_index: int = 0,
                t: float = float("nan"), timings: dict | None = None) -> GelSightFrame:
         """Renders one frame. `timings` (optional) accumulates seconds under 'rasterise' and
@@ -614,23 +663,16 @@ class GelSightRenderer:
         cos_inc -= np.float32(self._sin_el)
         delta_rgb = cv2.transform(cos_inc, self._color_mat_t)  # (Hc, Wc, 3) image levels
         d16 = np.rint(delta_rgb).astype(np.int16)
-        if self.s > 1:
-            d16 = cv2.resize(d16, (self.W, self.H), interpolation=cv2.INTER_LINEAR)
-        img16 = cv2.add(self._bg16, d16)
-        self._stamp_markers(img16, self._marker_px(markers))
-        img = self._compose(img16, sample_index)
-        if self.s > 1:
-            pressure = cv2.resize(p_tot, (self.W, self.H), interpolation=cv2.INTER_LINEAR)
-        else:
-            pressure = p_tot
+        img = self._compose_contact(d16, markers, sample_index)
         t2 = time.perf_counter()
         if timings is not None:
             timings["rasterise"] = timings.get("rasterise", 0.0) + t1 - t0
             timings["shading"] = timings.get("shading", 0.0) + t2 - t1
-        for a in (img, pressure, markers, wrench):
+        for a in (img, p_tot, markers, wrench):
             a.setflags(write=False)
         return GelSightFrame(
-            image=img, pressure=pressure, markers=markers, wrench=wrench,
+            image=img, pressure_coarse=p_tot, pressure_scale=self.s, markers=markers,
+            wrench=wrench,
             sample_index=int(sample_index), time=t, num_contacts=len(contacts),
             pressure_force_n=float(p_tot.sum()) * self.area_c,
             max_indentation_mm=float(delta.max()) * 1e3,

@@ -69,22 +69,40 @@ def _rigid_properties(friction: float, resolution_m: float = 1e-3) -> ProximityP
     return props
 
 
-def _add_pad(plant, X_WS: RigidTransform, modulus_pa: float, friction: float):
-    """Pad box welded to world; its sensing frame S has origin at the top-face centre."""
+def _add_pad(plant, X_WS: RigidTransform, modulus_pa: float, friction: float,
+             on_body: bool = False):
+    """Pad box fixed in the world; its sensing frame S has origin at the top-face centre.
+    With `on_body`, the pad and S belong to a body "finger" welded to the world at X_WS
+    (S then sits 1 mm above the finger origin), else to the world body. Returns that body."""
     sx, sy, sz = PAD_SIZE_M
-    X_WPad = X_WS @ RigidTransform([0.0, 0.0, -sz / 2])
-    plant.RegisterCollisionGeometry(plant.world_body(), X_WPad, Box(sx, sy, sz),
-                                    "gelsight_pad", _pad_properties(modulus_pa, friction))
-    plant.AddFrame(FixedOffsetFrame("gelsight", plant.world_frame(), X_WS))
+    if on_body:
+        body = plant.AddRigidBody("finger", SpatialInertia.SolidBoxWithMass(
+            0.02, 0.02, 0.02, 0.02))
+        X_BS = RigidTransform([0.0, 0.0, 0.001])
+        plant.WeldFrames(plant.world_frame(), body.body_frame(),
+                         X_WS @ X_BS.inverse())
+    else:
+        body, X_BS = plant.world_body(), X_WS
+    plant.RegisterCollisionGeometry(body, X_BS @ RigidTransform([0.0, 0.0, -sz / 2]),
+                                    Box(sx, sy, sz), "gelsight_pad",
+                                    _pad_properties(modulus_pa, friction))
+    plant.AddFrame(FixedOffsetFrame("gelsight", body.body_frame(), X_BS))
+    return body
 
 
 def build_press_scene(indenter: str = "plate", angle_deg: float = 0.0,
                       config: GelSightConfig | None = None, with_sensor: bool = True,
                       time_step: float = 0.002, pad_modulus_pa: float = 3e5,
-                      X_WS: RigidTransform | None = None) -> GelSightScene:
+                      X_WS: RigidTransform | None = None, pad_on_body: bool = False,
+                      pad_registered_last: bool = False,
+                      indenter_hydroelastic: bool = True) -> GelSightScene:
     """Pad + indenter pushed along -z_S. indenter: 'plate' (50 x 50 mm rigid box), 'sphere'
     (radius 10 mm) or 'cylinder' (radius 5 mm, length 14 mm, axis in the pad plane at
     `angle_deg` from x_S). The actuator force is the diagram's input 0 (negative: towards pad).
+    `pad_on_body`: the pad sits on a welded body instead of the world body.
+    `pad_registered_last`: register the pad after the indenter (so it is id_N of the surface).
+    `indenter_hydroelastic=False`: no hydroelastic properties on the indenter, so Drake falls
+    back to point contact.
     """
     X_WS = RigidTransform(RollPitchYaw(0.3, -0.2, 0.5), [0.1, -0.05, 0.2]) if X_WS is None \
         else X_WS
@@ -93,10 +111,15 @@ def build_press_scene(indenter: str = "plate", angle_deg: float = 0.0,
         MultibodyPlantConfig(time_step=time_step, contact_model="hydroelastic_with_fallback",
                              discrete_contact_approximation="sap"), builder)
     plant.mutable_gravity_field().set_gravity_vector([0.0, 0.0, 0.0])
-    _add_pad(plant, X_WS, pad_modulus_pa, 1.0)
+    if not pad_registered_last:
+        pad_body = _add_pad(plant, X_WS, pad_modulus_pa, 1.0, pad_on_body)
     body = plant.AddRigidBody("indenter", SpatialInertia.SolidBoxWithMass(
         0.05, 0.02, 0.02, 0.02))
-    props = _rigid_properties(1.0)
+    if indenter_hydroelastic:
+        props = _rigid_properties(1.0)
+    else:
+        props = ProximityProperties()
+        AddContactMaterial(friction=CoulombFriction(1.0, 1.0), properties=props)
     if indenter == "plate":
         plant.RegisterCollisionGeometry(body, RigidTransform([0, 0, 0.005]),
                                         Box(0.05, 0.05, 0.01), "plate", props)
@@ -110,15 +133,19 @@ def build_press_scene(indenter: str = "plate", angle_deg: float = 0.0,
                                         Cylinder(0.005, 0.014), "cylinder", props)
     else:
         raise ValueError(f"unknown indenter {indenter!r}: use 'plate', 'sphere' or 'cylinder'")
-    S = plant.GetFrameByName("gelsight")
-    joint = plant.AddJoint(PrismaticJoint("normal", S, body.body_frame(), [0, 0, 1],
+    if pad_registered_last:
+        pad_body = _add_pad(plant, X_WS, pad_modulus_pa, 1.0, pad_on_body)
+    # The joint hangs off a world frame coincident with S (a joint to the pad's own body would
+    # filter the pad/indenter collisions as adjacent bodies).
+    base = plant.AddFrame(FixedOffsetFrame("indenter_base", plant.world_frame(), X_WS))
+    joint = plant.AddJoint(PrismaticJoint("normal", base, body.body_frame(), [0, 0, 1],
                                           damping=30.0))
     plant.AddJointActuator("normal_actuator", joint)
     plant.Finalize()
     sensor = None
     if with_sensor:
-        sensor = AddGelSightSensor(builder, plant, scene_graph, plant.world_body(),
-                                   "gelsight_pad", "gelsight", config, name="gelsight")
+        sensor = AddGelSightSensor(builder, plant, scene_graph, pad_body, "gelsight_pad",
+                                   "gelsight", config, name="gelsight")
     builder.ExportInput(plant.get_actuation_input_port(), "actuation")
     return GelSightScene(builder.Build(), plant, scene_graph, sensor, joint)
 
