@@ -1,0 +1,1119 @@
+"""Contact microphone: modal sound synthesis from MultibodyPlant contact results.
+
+``ContactMicrophone`` is a LeafSystem attached to one body (the packing base; the receiving cup
+when pouring). Every ``update_period`` (10 ms) a periodic discrete update reads the plant's
+``contact_results``, ``body_spatial_velocities`` and ``body_poses`` and synthesises the next
+block of ``sample_rate * update_period`` samples (441 at 44.1 kHz). Physics is never stepped at
+audio rate. All state (modal resonator states, per-contact previous forces, the ring buffer,
+counters) is discrete state in the Context.
+
+Timing: the update at ``t_k = k T`` produces block ``k``, the samples at times
+``t_k + n / sample_rate``, n = 0..N-1, from the contacts seen at ``t_k`` (a zero-order hold of
+the contact state over the block). A contact that starts in ``(t_{k-1}, t_k]`` is first seen at
+``t_k`` and its onset impulse is placed at sample 0 of block ``k``: the sound starts within one
+block (0 to 10 ms) after the contact. After ``AdvanceTo(D)`` (D a multiple of T) exactly
+``D * sample_rate`` samples exist, covering ``[0, D)``. Between events the ``audio`` output is
+the block ``[t_k, t_k + T)``; a discrete update of another system at ``t_{k+1}`` reads the
+pre-update value, i.e. exactly the samples up to its own time.
+
+Sound model (docs/microphone.md has the derivation):
+
+* each material is a bank of modes ``a_k exp(-pi eta_k f_k t) sin(2 pi f_k t)``
+  (``mulsa_drake.sensors.materials``) realised as exactly-discretised complex one-pole
+  resonators ``z[n] = p z[n-1] + u[n]``, ``p = exp((-pi eta f + i 2 pi f) / fs)``,
+  ``y = sum Im(z)``: the sampled impulse response is exact and the state carries across
+  blocks, so block edges never click;
+* impacts: a new contact or a rise ``dF`` of its normal force is an impulse
+  ``J = max(dF * tau, m_eff * dv_n)`` (``tau`` the struck material's contact time, ``m_eff``
+  the reduced mass of the two bodies, ``dv_n`` the normal approach speed lost since the last
+  block, only for new contacts), low-passed per mode by the contact-pulse spectrum; a force
+  drop (release) gives ``-release_gain * |dF| * tau``;
+* scraping: white force noise of std ``roughness * F_n * v_slip`` (slip speed = tangential
+  relative velocity of the two bodies at the contact centroid), through the same modes;
+* the struck material is the softer one of the pair (longer ``contact_time_s``);
+* contacts involving the microphone's body (or bodies welded to it, not through the world) are
+  heard at full strength, others at ``other_contact_gain_db`` (optionally through a chain of
+  touching bodies, ``transmission_hops``);
+* an optional ``external_excitation`` input lets other sound sources (pouring beads) inject a
+  random impulse train and a tunable extra resonator (an air column) per block;
+* a white noise floor (0 turns it off: free motion is then exactly zero), output gain, clip.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.systems.framework import BasicVector, LeafSystem
+
+from mulsa_drake.sensors.materials import (
+    AcousticMaterial,
+    MaterialLookup,
+    get_material,
+    impulse_spectrum_envelope,
+)
+
+__all__ = [
+    "ContactMicrophoneConfig",
+    "ExternalExcitation",
+    "EXTERNAL_EXCITATION_FIELDS",
+    "ModalBank",
+    "ContactMicrophone",
+    "AddContactMicrophone",
+]
+
+
+# ----------------------------------------------------------------------------- configuration
+
+@dataclass
+class ContactMicrophoneConfig:
+    """Contact microphone settings (units in brackets).
+
+    Attributes:
+        sample_rate: audio rate [Hz] (> 0); 44.1 kHz like the paper's piezo interface.
+        update_period: block period T [s] (> 0); ``sample_rate * update_period`` must be an
+            integer (the block size N, 441 by default).
+        buffer_duration: ring buffer length [s] exposed as ``audio_buffer`` (>= one block).
+        noise_floor: std of the additive white noise [full scale] (>= 0); 0 turns it off.
+        other_contact_gain_db: gain [dB] (<= 0) of contacts not touching the microphone body.
+        transmission_hops: contacts this many touching bodies away from the microphone body
+            are heard at ``transmission_gain_db`` per hop instead (0 = off, as the paper's
+            "only the attached object" rule).
+        transmission_gain_db: gain [dB] per hop of a contact chain (<= 0).
+        release_gain: impulse of a force drop relative to a rise of the same size (>= 0).
+        force_change_threshold: normal-force changes below this [N] are solver noise (>= 0).
+        highpass_hz: corner [Hz] of the first-order AC coupling of the piezo and its preamp
+            (>= 0, below the lowest mode; 0 = off): removes the DC drift that sustained loads
+            and positive impulse trains (beads) would otherwise leave in the signal.
+        output_gain: overall linear gain (> 0).
+        clip_level: hard clip of the output [full scale] (> 0), or None for no clipping.
+        max_contacts: contact pairs tracked per block (>= 1); the strongest are kept.
+        num_external_sources: number of 8-value groups on ``external_excitation`` (>= 0);
+            0 declares no such port.
+        external_material: material excited by external sources; None: the dominant material
+            of the microphone body's own geometries (the lookup's default if it has none).
+        follow_world_welds: treat bodies welded to the world as welded to each other
+            (default False: a table and the base are separate objects).
+        seed: default random seed (>= 0); per-context via ``ContactMicrophone.set_seed``.
+    """
+
+    sample_rate: float = 44100.0
+    update_period: float = 0.01
+    buffer_duration: float = 4.0
+    noise_floor: float = 1e-4
+    other_contact_gain_db: float = -40.0
+    transmission_hops: int = 0
+    transmission_gain_db: float = -6.0
+    release_gain: float = 0.25
+    force_change_threshold: float = 1e-3
+    highpass_hz: float = 20.0
+    output_gain: float = 1.0
+    clip_level: float | None = 1.0
+    max_contacts: int = 32
+    num_external_sources: int = 1
+    external_material: str | None = None
+    follow_world_welds: bool = False
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        def bad(name, allowed):
+            raise ValueError(f"ContactMicrophoneConfig.{name} = {getattr(self, name)!r} is "
+                             f"invalid; allowed: {allowed}")
+
+        def finite(v):
+            return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+        if not (finite(self.sample_rate) and self.sample_rate > 0):
+            bad("sample_rate", "a finite number > 0 [Hz]")
+        if not (finite(self.update_period) and self.update_period > 0):
+            bad("update_period", "a finite number > 0 [s]")
+        n = self.sample_rate * self.update_period
+        if round(n) < 1 or abs(n - round(n)) > 1e-6 * max(1.0, n):
+            bad("update_period", f"a period making sample_rate * update_period an integer >= 1 "
+                                 f"(got {n!r} samples per block)")
+        if not (finite(self.buffer_duration)
+                and round(self.buffer_duration * self.sample_rate) >= round(n)):
+            bad("buffer_duration", f">= one block ({self.update_period!r} s)")
+        if not (finite(self.noise_floor) and self.noise_floor >= 0):
+            bad("noise_floor", "a finite number >= 0 (0 = off)")
+        for name in ("other_contact_gain_db", "transmission_gain_db"):
+            if not (finite(getattr(self, name)) and getattr(self, name) <= 0):
+                bad(name, "a finite number <= 0 [dB]")
+        if not (isinstance(self.transmission_hops, int) and self.transmission_hops >= 0):
+            bad("transmission_hops", "an integer >= 0")
+        for name in ("release_gain", "force_change_threshold", "highpass_hz"):
+            if not (finite(getattr(self, name)) and getattr(self, name) >= 0):
+                bad(name, "a finite number >= 0")
+        if self.highpass_hz >= 0.45 * self.sample_rate:
+            bad("highpass_hz", f"a corner below 0.45 * sample_rate ({0.45 * self.sample_rate})")
+        if not (finite(self.output_gain) and self.output_gain > 0):
+            bad("output_gain", "a finite number > 0")
+        if self.clip_level is not None and not (finite(self.clip_level) and self.clip_level > 0):
+            bad("clip_level", "None or a finite number > 0")
+        if not (isinstance(self.max_contacts, int) and self.max_contacts >= 1):
+            bad("max_contacts", "an integer >= 1")
+        if not (isinstance(self.num_external_sources, int) and self.num_external_sources >= 0):
+            bad("num_external_sources", "an integer >= 0")
+        if self.external_material is not None and not isinstance(self.external_material, str):
+            bad("external_material", "None or a material name")
+        if not (isinstance(self.seed, int) and self.seed >= 0):
+            bad("seed", "an integer >= 0")
+
+    @property
+    def block_size(self) -> int:
+        """Samples per block N = sample_rate * update_period."""
+        return int(round(self.sample_rate * self.update_period))
+
+    @property
+    def buffer_size(self) -> int:
+        """Samples in the ring buffer = round(buffer_duration * sample_rate)."""
+        return int(round(self.buffer_duration * self.sample_rate))
+
+
+#: Layout of one source's group of values on the ``external_excitation`` input port.
+EXTERNAL_EXCITATION_FIELDS = (
+    "impulse_rate",
+    "impulse_mean",
+    "impulse_spread",
+    "body_gain",
+    "resonance_frequency",
+    "resonance_loss_factor",
+    "resonance_gain",
+    "noise_force",
+)
+
+
+@dataclass
+class ExternalExcitation:
+    """One external sound source for the next block (e.g. beads landing in the cup).
+
+    Attributes:
+        impulse_rate: mean rate of a Poisson impulse train [1/s] (beads per second =
+            landing mass flow / bead mass), >= 0.
+        impulse_mean: mean impulse per event [N s] (bead m * sqrt(2 g h)), >= 0.
+        impulse_spread: relative std of the impulses (>= 0; each is mean * max(0, 1 + s xi)).
+        body_gain: weight of the impulses on the microphone body's modes (the cup), >= 0.
+        resonance_frequency: extra resonator frequency [Hz] (the air column above the fill,
+            c / (4 (L + 0.61 r))); <= 0 disables it. May change every block (no click).
+        resonance_loss_factor: its loss factor eta, in (0, 2).
+        resonance_gain: its amplitude per unit impulse [full scale / (N s)], >= 0.
+        noise_force: std of a continuous white force noise [N] on the same targets (a steady
+            stream, rolling), >= 0.
+    """
+
+    impulse_rate: float = 0.0
+    impulse_mean: float = 0.0
+    impulse_spread: float = 0.0
+    body_gain: float = 1.0
+    resonance_frequency: float = 0.0
+    resonance_loss_factor: float = 0.1
+    resonance_gain: float = 0.0
+    noise_force: float = 0.0
+
+    def to_vector(self) -> np.ndarray:
+        return np.array([getattr(self, f) for f in EXTERNAL_EXCITATION_FIELDS], dtype=float)
+
+    @classmethod
+    def from_vector(cls, v) -> ExternalExcitation:
+        v = np.asarray(v, dtype=float).reshape(-1)
+        if v.shape[0] != len(EXTERNAL_EXCITATION_FIELDS):
+            raise ValueError(f"external excitation needs {len(EXTERNAL_EXCITATION_FIELDS)} "
+                             f"values {EXTERNAL_EXCITATION_FIELDS}, got {v.shape[0]}")
+        return cls(*[float(x) for x in v])
+
+    @staticmethod
+    def pack(sources: Sequence[ExternalExcitation]) -> np.ndarray:
+        """Concatenate several sources into one ``external_excitation`` port value."""
+        return np.concatenate([s.to_vector() for s in sources]) if sources else np.zeros(0)
+
+
+# ----------------------------------------------------------------------------- random numbers
+
+_M64 = (1 << 64) - 1
+_NOISE_TABLE_LEN = 1 << 17
+
+
+def _splitmix(x: int) -> int:
+    x = (x + 0x9E3779B97F4A7C15) & _M64
+    x = ((x ^ (x >> 30)) * 0xBF58476D1CE4E5B9) & _M64
+    x = ((x ^ (x >> 27)) * 0x94D049BB133111EB) & _M64
+    return x ^ (x >> 31)
+
+
+def _hash(seed: int, block: int, stream: int) -> int:
+    """Counter-based random 64-bit integer for (seed, block counter, stream)."""
+    return _splitmix((((seed * 0x100000001B3) ^ block) * 0x9E3779B97F4A7C15 ^ stream) & _M64)
+
+
+# ----------------------------------------------------------------------------- modal bank
+
+class ModalBank:
+    """Constant tables of the resonator bank for a list of materials at one block size.
+
+    Mode ``k`` is ``z[n] = p_k z[n-1] + u_k[n]`` with ``p_k = exp((-pi eta_k f_k + 2 pi i f_k)
+    / fs)`` and output ``y[n] = sum_k Im(z_k[n])`` (the gains are applied at the input), so an
+    impulse ``J`` at sample ``n0`` rings exactly as ``a_k J exp(-d_k t) sin(2 pi f_k t)``,
+    ``t = (n - n0) / fs``. Modes at or above 0.45 fs are dropped (they would alias).
+
+    Excitation kinds (per-mode input weights; ``S`` = ``impulse_spectrum_envelope``):
+
+    * ``"imp"``: an impulse J [N s] (collision momentum), weight ``a_k S(f_k tau)``;
+    * ``"step"``: a step dF [N] of the contact force, rising over ~tau: its ringing part equals
+      an impulse dF / (2 pi f_k), weight ``a_k S(f_k tau) / (2 pi f_k)`` (a piezo is AC
+      coupled: the static deflection is not sound);
+    * ``"scr"``: dense force noise [N s per sample] (scraping), weight ``a_k``.
+
+    ``step`` advances one block; it is a pure function of its arguments.
+    """
+
+    KINDS = ("imp", "step", "scr")
+
+    def __init__(self, materials: Sequence[AcousticMaterial], sample_rate: float,
+                 block_size: int):
+        self.materials = list(materials)
+        self.sample_rate = float(sample_rate)
+        N = self.block_size = int(block_size)
+        ts = 1.0 / self.sample_rate
+        freqs, etas, w_imp, w_step, w_scr, slices = [], [], [], [], [], []
+        for mat in self.materials:
+            start = len(freqs)
+            for f, eta, a in zip(mat.frequencies_hz, mat.loss_factors, mat.gains, strict=True):
+                if f >= 0.45 * self.sample_rate:
+                    continue
+                shaped = a * impulse_spectrum_envelope(f, mat.contact_time_s)
+                freqs.append(f)
+                etas.append(eta)
+                w_imp.append(shaped)
+                w_step.append(shaped / (2.0 * np.pi * f))
+                w_scr.append(a)
+            slices.append(slice(start, len(freqs)))
+        self.slices = slices
+        self.num_modes = K = len(freqs)
+        f = np.array(freqs, dtype=float)
+        eta = np.array(etas, dtype=float)
+        self.frequencies = f
+        self.decay_rates = np.pi * eta * f  # d_k [1/s]
+        self.p = np.exp((-self.decay_rates + 2j * np.pi * f) * ts)  # (K,)
+        n = np.arange(N + 1)
+        powers = self.p[None, :] ** n[:, None] if K else np.zeros((N + 1, 0), complex)
+        self.pN = powers[N].copy()  # p^N
+        self.P_re = np.ascontiguousarray(powers[1:].real)  # (N, K): p^(n+1)
+        self.P_im = np.ascontiguousarray(powers[1:].imag)
+        self.Q = np.ascontiguousarray(powers[N - 1 :: -1][:N].T)  # (K, N): p^(N-1-m)
+        # real and imaginary parts for the matrix-vector products (real BLAS; complex gemv
+        # can switch to multithreading at this size and then stall on a busy machine)
+        self.Q_re = np.ascontiguousarray(self.Q.real)
+        self.Q_im = np.ascontiguousarray(self.Q.imag)
+        self.w = {"imp": np.array(w_imp, dtype=float), "step": np.array(w_step, dtype=float),
+                  "scr": np.array(w_scr, dtype=float)}
+        imag = powers[:N].imag  # (N, K): Im(p^j), j = 0..N-1
+        self.nfft = 1 << int(math.ceil(math.log2(2 * N - 1))) if N > 1 else 2
+        self.kernels = {}  # (material index, kind) -> (N,) time kernel
+        self.kernel_fft = {}
+        for m, s in enumerate(slices):
+            for kind in self.KINDS:
+                h = imag[:, s] @ self.w[kind][s] if s.stop > s.start else np.zeros(N)
+                self.kernels[(m, kind)] = h
+                self.kernel_fft[(m, kind)] = np.fft.rfft(h, self.nfft)
+
+    def set_noise_table(self, table: np.ndarray) -> None:
+        """Pre-transform the block-aligned segments of a noise table for ``noise`` inputs.
+
+        Segment j is ``table[j N : (j + 1) N]``; its spectrum and its projection on the mode
+        states (and those of ``ramp * segment``, ramp = (n + 1) / N) are stored, so a scraping
+        channel costs no FFT and no matrix product per block.
+        """
+        N, nfft = self.block_size, self.nfft
+        segs = np.asarray(table, dtype=float)[: (len(table) // N) * N].reshape(-1, N)
+        ramp = np.arange(1, N + 1) / N
+        self.noise_segments = segs
+        self.noise_fft = (np.fft.rfft(segs, nfft), np.fft.rfft(segs * ramp, nfft))
+        self.noise_proj = (segs @ self.Q.T, (segs * ramp) @ self.Q.T)  # (S, K) complex
+
+    def step(self, z: np.ndarray, events: Mapping[tuple[int, str], list[tuple[int, float]]],
+             dense: Mapping[tuple[int, str], np.ndarray],
+             noise: Mapping[tuple[int, str], list[tuple[int, float, float]]] | None = None,
+             ) -> tuple[np.ndarray, np.ndarray]:
+        """One block: returns (y (N,), new state z (K,) complex).
+
+        Args:
+            z: complex mode states at the end of the previous block.
+            events: {(material index, kind): [(sample offset n0, value), ...]}, value J [N s]
+                for "imp", dF [N] for "step".
+            dense: {(material index, kind): (N,) per-sample input}, e.g. force * (1 / fs).
+            noise: {(material index, kind): [(segment j, c0, c1), ...]}: the input
+                ``c0 * seg_j + c1 * ramp * seg_j`` (needs ``set_noise_table``).
+        """
+        N, nfft = self.block_size, self.nfft
+        if z.any():  # free ringing of the previous state, then advance it by one block
+            y = self.P_im @ z.real + self.P_re @ z.imag
+            z = z * self.pN
+        else:
+            y = np.zeros(N)
+            z = z.copy()
+        spec = None  # accumulated output spectrum of dense and noise inputs
+        if dense:
+            for (m, kind), u in dense.items():
+                term = np.fft.rfft(u, nfft) * self.kernel_fft[(m, kind)]
+                spec = term if spec is None else spec + term
+                s = self.slices[m]
+                z[s] += self.w[kind][s] * ((self.Q_re[s] @ u) + 1j * (self.Q_im[s] @ u))
+        if noise:
+            f0, f1 = self.noise_fft
+            q0, q1 = self.noise_proj
+            for (m, kind), items in noise.items():
+                s = self.slices[m]
+                u_f, u_q = 0.0, 0.0
+                for j, c0, c1 in items:
+                    if c1:
+                        u_f = u_f + (c0 * f0[j] + c1 * f1[j])
+                        u_q = u_q + (c0 * q0[j, s] + c1 * q1[j, s])
+                    else:
+                        u_f = u_f + c0 * f0[j]
+                        u_q = u_q + c0 * q0[j, s]
+                term = u_f * self.kernel_fft[(m, kind)]
+                spec = term if spec is None else spec + term
+                z[s] += self.w[kind][s] * u_q
+        if spec is not None:
+            y += np.fft.irfft(spec, nfft)[:N]
+        for (m, kind), evs in events.items():
+            s = self.slices[m]
+            if s.stop == s.start:
+                continue
+            h = self.kernels[(m, kind)]
+            w = self.w[kind][s]
+            Qs = self.Q[s]
+            for n0, value in evs:
+                y[n0:] += value * h[: N - n0]
+                z[s] += (w * value) * Qs[:, n0]
+        if z.size and np.max(np.abs(z)) < 1e-12:  # rung out: exact silence from here on
+            z[:] = 0.0
+        return y, z
+
+
+# ----------------------------------------------------------------------------- the system
+
+_SLOT_FIELDS = 6  # key_lo, key_hi, F_prev [N], scrape amplitude [N], material index, gain
+_EXT = len(EXTERNAL_EXCITATION_FIELDS)
+_MIN_SCRAPE = 1e-7  # scrape amplitude [N] below which scraping is skipped
+
+
+class AudioHistory:
+    """Immutable record of the last blocks (abstract state of the microphone).
+
+    ``blocks`` is a tuple of read-only (N,) arrays, oldest first. Being immutable it is shared,
+    not copied, when Drake clones the state (``__deepcopy__`` returns self): filing a block
+    costs O(1) instead of copying a 4 s discrete-state ring buffer (~0.1 ms) twice per update.
+    """
+
+    __slots__ = ("blocks",)
+
+    def __init__(self, blocks: tuple):
+        self.blocks = blocks
+
+    @staticmethod
+    def empty(num_blocks: int, block_size: int) -> AudioHistory:
+        zero = np.zeros(block_size)
+        zero.setflags(write=False)
+        return AudioHistory((zero,) * num_blocks)
+
+    def appended(self, block: np.ndarray) -> AudioHistory:
+        if not self.blocks:
+            return self
+        block = np.array(block, dtype=float)
+        block.setflags(write=False)
+        return AudioHistory(self.blocks[1:] + (block,))
+
+    def __deepcopy__(self, memo):
+        return self
+
+    def __copy__(self):
+        return self
+
+
+_ZERO3 = (0.0, 0.0, 0.0)
+_ZERO6 = (0.0,) * 6
+
+
+def _sub(a, b):
+    return (a[0] - b[0], a[1] - b[1], a[2] - b[2])
+
+
+def _dot(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _cross(a, b):
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def _point_velocity(w, v, r):
+    """v_WBq = v_WBo + w_WB x p_BoBq (all tuples)."""
+    return (v[0] + w[1] * r[2] - w[2] * r[1], v[1] + w[2] * r[0] - w[0] * r[2],
+            v[2] + w[0] * r[1] - w[1] * r[0])
+
+
+class ContactMicrophone(LeafSystem):
+    """Piezo contact microphone on one body of a MultibodyPlant (see the module docstring).
+
+    Input ports:
+        contact_results: the plant's ContactResults (abstract).
+        body_spatial_velocities: the plant's list of V_WB (abstract).
+        body_poses: the plant's list of X_WB (abstract).
+        external_excitation: vector of ``8 * num_external_sources`` values, the fields of
+            ``ExternalExcitation`` per source (only when num_external_sources > 0; may be left
+            unconnected: then no external sound).
+
+    Output ports:
+        audio: the block synthesised at the last update, N = sample_rate * update_period
+            samples (vector, full scale +-1).
+        audio_buffer: the last ``buffer_size`` samples in time order, newest last (vector);
+            zeros before the first sample.
+        sample_count: number of samples synthesised so far (vector of size 1); the newest
+            sample of ``audio_buffer`` / ``audio`` has index sample_count - 1 (t = index / fs).
+
+    State (Context): discrete groups ``modes`` (resonator, external-resonator and high-pass
+    states), ``contacts`` (per tracked contact: geometry pair, previous normal force, previous
+    scrape amplitude, material, gain), ``velocities`` (V_WB of bodies with geometry at the last
+    update), ``count`` (blocks synthesised), ``block`` (the newest block); abstract
+    ``history`` (AudioHistory: the older blocks of the ring buffer). A periodic discrete
+    update (``update_period``, offset 0) synthesises; a periodic unrestricted update at the
+    same times files the previous block into the history. Initialization events reset
+    everything and record the contacts present at the start, which then make no onset sound.
+    Per-context random seed: numeric parameter 0 (``set_seed``).
+
+    Construct with ``AddContactMicrophone`` or directly:
+    ``ContactMicrophone(plant, scene_graph, body, config, material_lookup)``.
+    """
+
+    def __init__(self, plant, scene_graph, body, config: ContactMicrophoneConfig | None = None,
+                 material_lookup: MaterialLookup | Mapping[str, str] | None = None,
+                 extra_bodies: Sequence = ()):
+        super().__init__()
+        from pydrake.geometry import Role  # noqa: PLC0415
+
+        config = ContactMicrophoneConfig() if config is None else config
+        if not isinstance(config, ContactMicrophoneConfig):
+            raise ValueError(f"config must be a ContactMicrophoneConfig, got "
+                             f"{type(config).__name__}")
+        config.validate()
+        if not plant.is_finalized():
+            raise ValueError("ContactMicrophone needs a finalized MultibodyPlant")
+        inspector = (scene_graph.model_inspector() if hasattr(scene_graph, "model_inspector")
+                     else scene_graph)
+        if not isinstance(material_lookup, MaterialLookup):
+            material_lookup = MaterialLookup(plant, inspector, material_lookup)
+        self._config = config
+        self._lookup = material_lookup
+        self._body_index = int(body.index())
+        self._N = N = config.block_size
+        self._B = config.buffer_size
+        self._num_blocks = -(-self._B // N)
+        self._fs = float(config.sample_rate)
+
+        # --- bodies: the microphone's weld group, masses, bodies that own geometry
+        self._group = self._weld_group(plant, body, config.follow_world_welds)
+        for extra in extra_bodies:
+            self._group |= self._weld_group(plant, extra, config.follow_world_welds)
+        nb = plant.num_bodies()
+        inv_mass = [0.0] * nb
+        world = plant.world_body().index()
+        for b in range(nb):
+            bi = plant.get_body(_bidx(b))
+            welded = plant.GetBodiesWeldedTo(bi)
+            if bi.index() == world or any(w.index() == world for w in welded):
+                inv_mass[b] = 0.0  # anchored: infinite mass
+            else:
+                total = sum(float(w.default_mass()) for w in welded)
+                inv_mass[b] = 1.0 / total if total > 0 else math.inf
+        self._inv_mass = inv_mass
+
+        # --- geometries: stable small indices, bodies, materials
+        all_ids = {g.get_value(): g for g in inspector.GetAllGeometryIds(Role.kProximity)}
+        used_names: list[str] = []
+        self._geom = {}  # gid value -> (stable index, body index, material index)
+        for i, gv in enumerate(sorted(all_ids)):
+            frame_body = plant.GetBodyFromFrameId(inspector.GetFrameId(all_ids[gv]))
+            if frame_body is None:
+                continue
+            mname = material_lookup.material_name(gv)
+            if mname not in used_names:
+                used_names.append(mname)
+            self._geom[gv] = (i, int(frame_body.index()), used_names.index(mname))
+        ext = config.external_material
+        if ext is None:
+            own = [used_names[m] for (_, b, m) in self._geom.values() if b in self._group]
+            ext = (max(sorted(set(own)), key=own.count) if own else material_lookup.default
+                   ) or "pla"
+        table = material_lookup.table
+        get_material(ext, table)  # validates the name
+        if ext not in used_names:
+            used_names.append(ext)
+        self._ext_material = used_names.index(ext)
+        self._material_names = used_names
+        self._materials = [table[n] for n in used_names]
+        self._rough = [m.roughness_s_per_m for m in self._materials]
+        self._softness = [(m.contact_time_s, m.mean_loss_factor) for m in self._materials]
+        self._bank = ModalBank(self._materials, self._fs, N)
+        self._hp = None
+        if config.highpass_hz > 0:
+            R = math.exp(-2.0 * math.pi * config.highpass_hz / self._fs)
+            m = np.arange(N)
+            self._hp = (R ** (m + 1.0), R ** (-m.astype(float)))  # R^(n+1), R^(-m)
+        # bodies that own proximity geometry and can move (anchored ones have V_WB = 0)
+        self._anchored = {b for b in range(nb) if inv_mass[b] == 0.0}
+        self._sound_bodies = sorted({b for (_, b, _) in self._geom.values()} - self._anchored)
+        self._sound_row = {b: r for r, b in enumerate(self._sound_bodies)}
+        self._other_gain = 10.0 ** (config.other_contact_gain_db / 20.0)
+        self._hop_gain = 10.0 ** (config.transmission_gain_db / 20.0)
+        self._ramp = np.arange(1, N + 1) / N
+        self._ramp.setflags(write=False)
+        rng = np.random.default_rng(config.seed)
+        noise = rng.standard_normal(_NOISE_TABLE_LEN)
+        noise /= noise.std()
+        noise.setflags(write=False)
+        self._noise = noise
+        self._bank.set_noise_table(noise)
+        self._num_segments = self._bank.noise_segments.shape[0]
+
+        # --- ports
+        self._contact_port = self.DeclareAbstractInputPort(
+            "contact_results", plant.get_contact_results_output_port().Allocate())
+        self._vel_port = self.DeclareAbstractInputPort(
+            "body_spatial_velocities",
+            plant.get_body_spatial_velocities_output_port().Allocate())
+        self._pose_port = self.DeclareAbstractInputPort(
+            "body_poses", plant.get_body_poses_output_port().Allocate())
+        self._n_ext = config.num_external_sources
+        self._ext_port = (self.DeclareVectorInputPort("external_excitation",
+                                                      _EXT * self._n_ext)
+                          if self._n_ext else None)
+
+        # --- state
+        K = self._bank.num_modes
+        # modes (re, im), external resonators (re, im), high-pass (x_prev, y_prev)
+        self._s_modes = self.DeclareDiscreteState(2 * K + 2 * self._n_ext + 2)
+        self._s_slots = self.DeclareDiscreteState(_SLOT_FIELDS * config.max_contacts)
+        self._s_vprev = self.DeclareDiscreteState(6 * len(self._sound_bodies))
+        self._s_count = self.DeclareDiscreteState(1)  # blocks synthesised
+        self._s_block = self.DeclareDiscreteState(N)  # the newest block
+        self._s_hist = self.DeclareAbstractState(
+            AbstractValue.Make(AudioHistory.empty(self._num_blocks - 1, N)))
+        self._p_seed = self.DeclareNumericParameter(BasicVector([float(config.seed)]))
+        # Synthesis is a discrete update: at t_k it runs after unrestricted updates, i.e. after
+        # a MultibodyPlant with sampled output ports has stepped, and so hears the contacts of
+        # the physics step that starts at t_k (as it does with unsampled ports). The history
+        # append is an unrestricted update (abstract state), which at t_k runs first and files
+        # the block of t_{k-1}; the outputs join history + newest block.
+        self.DeclareInitializationDiscreteUpdateEvent(self._initialize)
+        self.DeclareInitializationUnrestrictedUpdateEvent(self._reset_history)
+        self.DeclarePeriodicDiscreteUpdateEvent(config.update_period, 0.0, self._update)
+        self.DeclarePeriodicUnrestrictedUpdateEvent(config.update_period, 0.0, self._file_block)
+
+        deps = {self.all_state_ticket()}
+        self.DeclareVectorOutputPort("audio", N, self._calc_audio, prerequisites_of_calc=deps)
+        self.DeclareVectorOutputPort("audio_buffer", self._B, self._calc_buffer,
+                                     prerequisites_of_calc=deps)
+        self.DeclareVectorOutputPort("sample_count", 1, self._calc_count,
+                                     prerequisites_of_calc=deps)
+
+    # ------------------------------------------------------------------ public helpers
+    @property
+    def config(self) -> ContactMicrophoneConfig:
+        return self._config
+
+    @property
+    def material_lookup(self) -> MaterialLookup:
+        return self._lookup
+
+    @property
+    def material_names(self) -> list[str]:
+        """Materials in this microphone's modal bank (those the plant's geometries use)."""
+        return list(self._material_names)
+
+    @property
+    def modal_bank(self) -> ModalBank:
+        return self._bank
+
+    @property
+    def heard_bodies(self) -> list[int]:
+        """Body indices heard at full strength (the microphone body's weld group)."""
+        return sorted(self._group)
+
+    def set_seed(self, context, seed: int) -> None:
+        """Per-context random seed (noise floor, scraping noise, jitter, external sources)."""
+        if not (isinstance(seed, (int, np.integer)) and seed >= 0):
+            raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
+        context.get_mutable_numeric_parameter(self._p_seed).SetAtIndex(0, float(seed))
+
+    def get_audio_output_port(self):
+        return self.GetOutputPort("audio")
+
+    def get_audio_buffer_output_port(self):
+        return self.GetOutputPort("audio_buffer")
+
+    def get_sample_count_output_port(self):
+        return self.GetOutputPort("sample_count")
+
+    def blocks(self, context) -> tuple:
+        """The ring buffer as a tuple of (N,) blocks, oldest first, newest last (no copy)."""
+        hist = context.get_abstract_state(self._s_hist).get_value()
+        return hist.blocks + (context.get_discrete_state(self._s_block).value(),)
+
+    # ------------------------------------------------------------------ construction helpers
+    @staticmethod
+    def _weld_group(plant, body, follow_world: bool) -> set[int]:
+        """Indices of bodies rigidly welded to ``body`` (not through the world unless asked)."""
+        world = int(plant.world_body().index())
+        adj: dict[int, set[int]] = {}
+        for ji in plant.GetJointIndices():
+            j = plant.get_joint(ji)
+            if j.type_name() != "weld":
+                continue
+            a, c = int(j.parent_body().index()), int(j.child_body().index())
+            adj.setdefault(a, set()).add(c)
+            adj.setdefault(c, set()).add(a)
+        start = int(body.index())
+        group, todo = {start}, [start]
+        while todo:
+            b = todo.pop()
+            for nb in adj.get(b, ()):
+                if nb == world and not follow_world:
+                    continue
+                if nb not in group:
+                    group.add(nb)
+                    todo.append(nb)
+        return group
+
+    # ------------------------------------------------------------------ contact gathering
+    def _contacts(self, context):
+        """[(geom A, geom B, c_W, n_W or None, F_A_W)] from the current contact results.
+
+        ``n_W`` is the unit normal along the normal force on A (None: to be estimated);
+        ``F_A_W`` is the net contact force on A's body. All vectors as tuples.
+        """
+        results = self._contact_port.Eval(context)
+        out = []
+        geom = self._geom
+        for i in range(results.num_hydroelastic_contacts()):
+            info = results.hydroelastic_contact_info(i)
+            surf = info.contact_surface()
+            ga, gb = geom.get(surf.id_M().get_value()), geom.get(surf.id_N().get_value())
+            if ga is None or gb is None:
+                continue
+            out.append((ga, gb, surf.centroid().tolist(), None,
+                        info.F_Ac_W().get_coeffs().tolist()[3:]))
+        for i in range(results.num_point_pair_contacts()):
+            info = results.point_pair_contact_info(i)
+            pp = info.point_pair()
+            ga, gb = geom.get(pp.id_A.get_value()), geom.get(pp.id_B.get_value())
+            if ga is None or gb is None:
+                continue
+            # contact_force is on B; the force on A is its negative; nhat_BA_W points B -> A.
+            f = info.contact_force().tolist()
+            out.append((ga, gb, info.contact_point().tolist(),
+                        np.asarray(pp.nhat_BA_W).tolist(), (-f[0], -f[1], -f[2])))
+        return out
+
+    def _dominant(self, ma: int, mb: int, a_in_group: bool) -> int:
+        """The softer material sounds (longer contact time, then higher loss factor)."""
+        sa, sb = self._softness[ma], self._softness[mb]
+        if sa == sb:
+            return ma if a_in_group else mb
+        return ma if sa > sb else mb
+
+    def _distances(self, bodies_in_contact: list[tuple[int, int]]) -> dict[int, int]:
+        """Hop distance (<= transmission_hops) from the microphone group via touching bodies."""
+        dist = dict.fromkeys(self._group, 0)
+        hops = self._config.transmission_hops
+        if hops <= 0:
+            return dist
+        adj: dict[int, set[int]] = {}
+        for a, b in bodies_in_contact:
+            adj.setdefault(a, set()).add(b)
+            adj.setdefault(b, set()).add(a)
+        frontier = list(self._group)
+        for d in range(1, hops + 1):
+            nxt = []
+            for b in frontier:
+                for nb in adj.get(b, ()):
+                    if nb not in dist:
+                        dist[nb] = d
+                        nxt.append(nb)
+            frontier = nxt
+        return dist
+
+    def _evaluate_contacts(self, context, vprev, V):
+        """{key: (F_n, scrape, material, gain, dv_n, m_eff)} for the current contacts.
+
+        key: the sorted pair of stable geometry indices; F_n normal force [N]; scrape the
+        scraping force-noise amplitude [N] (gain applied); dv_n the normal approach speed lost
+        since the previous update [m/s] (0 without ``vprev``); m_eff the reduced mass [kg].
+        """
+        raw = self._contacts(context)
+        if not raw:
+            return {}
+        X = self._pose_port.Eval(context)
+        anchored = self._anchored
+        pairs = [(ga[1], gb[1]) for ga, gb, *_ in raw]
+        dist = self._distances(pairs)
+        hops = self._config.transmission_hops
+        rows = {}
+        for (ga, gb, c, n, F), (ba, bb) in zip(raw, pairs, strict=True):
+            fmag = math.sqrt(_dot(F, F))
+            if fmag <= 0.0:
+                continue
+            ra = rb = _ZERO3
+            va = vb = _ZERO3
+            if ba not in anchored:
+                ra = _sub(c, X[ba].translation().tolist())
+                Va = V[ba].get_coeffs().tolist()  # [w; v]
+                va = _point_velocity(Va[:3], Va[3:], ra)
+            if bb not in anchored:
+                rb = _sub(c, X[bb].translation().tolist())
+                Vb = V[bb].get_coeffs().tolist()
+                vb = _point_velocity(Vb[:3], Vb[3:], rb)
+            v_rel = _sub(va, vb)
+            if n is None:  # hydroelastic: normal along the force, corrected for friction
+                n = (F[0] / fmag, F[1] / fmag, F[2] / fmag)
+                vn = _dot(v_rel, n)
+                vt = (v_rel[0] - vn * n[0], v_rel[1] - vn * n[1], v_rel[2] - vn * n[2])
+                vtn = math.sqrt(_dot(vt, vt))
+                if vtn > 1e-9:  # friction is along the slip: remove it from the force
+                    fs = _dot(F, vt) / vtn
+                    fn_vec = (F[0] - fs * vt[0] / vtn, F[1] - fs * vt[1] / vtn,
+                              F[2] - fs * vt[2] / vtn)
+                    nn = math.sqrt(_dot(fn_vec, fn_vec))
+                    if nn > 0:
+                        n = (fn_vec[0] / nn, fn_vec[1] / nn, fn_vec[2] / nn)
+            Fn = _dot(F, n)
+            if Fn <= 0.0:
+                continue
+            vn = _dot(v_rel, n)
+            slip = math.sqrt(max(0.0, _dot(v_rel, v_rel) - vn * vn))
+            dv = 0.0
+            if vprev is not None:
+                ia, ib = self._sound_row.get(ba), self._sound_row.get(bb)
+                pa = vprev[6 * ia : 6 * ia + 6] if ia is not None else _ZERO6
+                pb = vprev[6 * ib : 6 * ib + 6] if ib is not None else _ZERO6
+                v_prev = _sub(_point_velocity(pa[:3], pa[3:], ra),
+                              _point_velocity(pb[:3], pb[3:], rb))
+                dv = max(0.0, vn - _dot(v_prev, n))  # approach speed -v.n lost
+            inv = self._inv_mass[ba] + self._inv_mass[bb]
+            m_eff = 1.0 / inv if inv > 0 else 0.0
+            mat = self._dominant(ga[2], gb[2], ba in self._group)
+            d = min(dist.get(ba, 1 << 30), dist.get(bb, 1 << 30))
+            gain = (1.0 if d == 0 else self._hop_gain**d if d <= hops else self._other_gain)
+            key = (ga[0], gb[0]) if ga[0] < gb[0] else (gb[0], ga[0])
+            rows[key] = (Fn, gain * self._rough[mat] * Fn * slip, mat, gain, dv, m_eff)
+        return rows
+
+    def _read_velocities(self, V) -> list[float]:
+        out: list[float] = []
+        for b in self._sound_bodies:
+            out.extend(V[b].get_coeffs().tolist())  # [w; v]
+        return out
+
+    def _write_slots(self, slots, rows):
+        cap = self._config.max_contacts
+        items = sorted(rows.items(), key=lambda kv: -kv[1][0])[:cap] if len(rows) > cap \
+            else rows.items()
+        slots[:] = -1.0
+        for i, ((k0, k1), r) in enumerate(items):
+            slots[_SLOT_FIELDS * i : _SLOT_FIELDS * (i + 1)] = (k0, k1, r[0], r[1], r[2], r[3])
+
+    # ------------------------------------------------------------------ events
+    def _initialize(self, context, discrete_state):
+        """Reset the discrete state; remember the contacts present at start (no onset sound)."""
+        for i in (self._s_modes, self._s_count, self._s_block):
+            discrete_state.get_mutable_vector(i).get_mutable_value()[:] = 0.0
+        V = self._vel_port.Eval(context)
+        self._write_slots(discrete_state.get_mutable_vector(self._s_slots).get_mutable_value(),
+                          self._evaluate_contacts(context, None, V))
+        if self._sound_bodies:
+            discrete_state.get_mutable_vector(self._s_vprev).get_mutable_value()[:] = \
+                self._read_velocities(V)
+
+    def _reset_history(self, context, state):
+        state.get_mutable_abstract_state(self._s_hist).set_value(
+            AudioHistory.empty(self._num_blocks - 1, self._N))
+
+    def _file_block(self, context, state):
+        """Append the newest block (synthesised at the previous update) to the history."""
+        if self._num_blocks > 1 and context.get_discrete_state(self._s_count).GetAtIndex(0) > 0:
+            hist = context.get_abstract_state(self._s_hist).get_value()
+            state.get_mutable_abstract_state(self._s_hist).set_value(
+                hist.appended(context.get_discrete_state(self._s_block).value()))
+
+    def _update(self, context, discrete_state):
+        cfg = self._config
+        N, bank = self._N, self._bank
+        seed = int(context.get_numeric_parameter(self._p_seed).GetAtIndex(0))
+        count = discrete_state.get_mutable_vector(self._s_count).get_mutable_value()
+        block = int(count[0])
+        slots = discrete_state.get_mutable_vector(self._s_slots).get_mutable_value()
+        vstate = discrete_state.get_mutable_vector(self._s_vprev).get_mutable_value()
+        modes = discrete_state.get_mutable_vector(self._s_modes).get_mutable_value()
+        K = bank.num_modes
+        ts = 1.0 / self._fs
+
+        prev = {}
+        if slots[0] >= 0:
+            sl = slots.tolist()
+            for j in range(0, len(sl), _SLOT_FIELDS):
+                if sl[j] < 0:
+                    break
+                prev[(int(sl[j]), int(sl[j + 1]))] = (sl[j + 2], sl[j + 3], int(sl[j + 4]),
+                                                      sl[j + 5])
+        vprev = vstate.tolist()
+        V = self._vel_port.Eval(context) if self._sound_bodies else None
+        rows = self._evaluate_contacts(context, vprev, V)
+
+        events: dict[tuple[int, str], list[tuple[int, float]]] = {}
+        dense: dict[tuple[int, str], np.ndarray] = {}
+        thr = cfg.force_change_threshold
+        release = cfg.release_gain
+
+        noise: dict[tuple[int, str], list[tuple[int, float, float]]] = {}
+        n_seg = self._num_segments
+
+        def add_scrape(mat, s0, s1, stream):
+            """Force noise of std ramping s0 -> s1 [N] over the block (a noise-table segment)."""
+            if s0 < _MIN_SCRAPE and s1 < _MIN_SCRAPE:
+                return
+            j = _hash(seed, block, stream) % n_seg
+            noise.setdefault((mat, "scr"), []).append((j, s0 * ts, (s1 - s0) * ts))
+
+        for key, (Fn, scrape, mat, gain, dv, m_eff) in rows.items():
+            stream = (key[0] << 20) ^ key[1]
+            old = prev.pop(key, None)
+            if old is None:  # onset at the start of the block: collision + load step
+                if m_eff * dv > 0:
+                    events.setdefault((mat, "imp"), []).append((0, gain * m_eff * dv))
+                events.setdefault((mat, "step"), []).append((0, gain * Fn))
+                add_scrape(mat, 0.0, scrape, stream)
+            else:
+                dF = Fn - old[0]
+                if abs(dF) > thr and (dF > 0 or release > 0):
+                    n0 = _hash(seed, block, stream ^ 0x5A5A5A5A) % N
+                    events.setdefault((mat, "step"), []).append(
+                        (n0, gain * dF * (1.0 if dF > 0 else release)))
+                add_scrape(mat, old[1] if old[2] == mat else 0.0, scrape, stream)
+        for key, (F_old, s_old, mat, gain) in prev.items():  # contacts that ended
+            stream = (key[0] << 20) ^ key[1]
+            if release > 0 and F_old > thr:
+                n0 = _hash(seed, block, stream ^ 0x5A5A5A5A) % N
+                events.setdefault((mat, "step"), []).append((n0, -release * gain * F_old))
+            add_scrape(mat, s_old, 0.0, stream)
+
+        ext_y = None
+        if self._ext_port is not None and self._ext_port.HasValue(context):
+            ev = self._ext_port.Eval(context)
+            if ev.any():
+                ext_y = self._external(ev, modes[2 * K : 2 * K + 2 * self._n_ext], seed, block,
+                                       dense)
+
+        z = modes[:K] + 1j * modes[K : 2 * K]
+        y, z = bank.step(z, events, dense, noise)
+        modes[:K] = z.real
+        modes[K : 2 * K] = z.imag
+        if ext_y is not None:
+            y += ext_y
+        if self._hp is not None:
+            y = self._highpass(y, modes[len(modes) - 2 :])
+        if cfg.output_gain != 1.0:
+            y *= cfg.output_gain
+        if cfg.noise_floor > 0:
+            off = _hash(seed, block, 0xF1002) % (_NOISE_TABLE_LEN - N)
+            y += cfg.noise_floor * self._noise[off : off + N]
+        if cfg.clip_level is not None:
+            np.clip(y, -cfg.clip_level, cfg.clip_level, out=y)
+
+        discrete_state.get_mutable_vector(self._s_block).get_mutable_value()[:] = y
+        count[0] = block + 1
+        self._write_slots(slots, rows)
+        if self._sound_bodies:
+            vstate[:] = self._read_velocities(V)
+
+    def _highpass(self, x, hp_state):
+        """First-order high-pass y[n] = R (y[n-1] + x[n] - x[n-1]), exact over the block.
+
+        y[n] = R^(n+1) (y_prev + sum_{m<=n} R^(-m) d[m]), d = diff(x); R^(-N) is small (e^(2 pi
+        f_c T), 3.5 for 20 Hz and 10 ms) so the cumulative sum loses no precision.
+        """
+        x_prev, y_prev = hp_state[0], hp_state[1]
+        if not (x_prev or y_prev or x.any()):
+            return x
+        r_pos, r_neg = self._hp
+        d = np.empty_like(x)
+        d[0] = x[0] - x_prev
+        np.subtract(x[1:], x[:-1], out=d[1:])
+        d *= r_neg
+        y = np.cumsum(d)
+        if y_prev:
+            y += y_prev
+        y *= r_pos
+        hp_state[0] = x[-1]
+        hp_state[1] = y[-1] if (x[-1] or abs(y[-1]) >= 1e-12) else 0.0
+        return y
+
+    def _external(self, ev, res_state, seed, block, dense):
+        """Add external sources' excitation; advance their resonators; return their output."""
+        N, ts = self._N, 1.0 / self._fs
+        T = self._config.update_period
+        mat = self._ext_material
+        y = None
+        n = np.arange(N + 1)
+        for src in range(self._n_ext):
+            (rate, mean, spread, body_gain, f_res, eta_res, g_res, noise_f) = (
+                float(x) for x in ev[_EXT * src : _EXT * (src + 1)])
+            u = np.zeros(N)  # impulses [N s] per sample
+            if rate > 0 and mean > 0:
+                rng = np.random.default_rng((seed, block, 7919 + src))
+                count = rng.poisson(rate * T)
+                if count:
+                    pos = rng.integers(0, N, count)
+                    mag = mean * np.maximum(0.0, 1.0 + max(spread, 0.0)
+                                            * rng.standard_normal(count))
+                    u += np.bincount(pos, weights=mag, minlength=N)
+            if body_gain > 0 and u.any():
+                key = (mat, "imp")
+                dense[key] = dense.get(key, 0.0) + body_gain * u
+            if noise_f > 0:
+                off = _hash(seed, block, 0xE0000 + src) % (_NOISE_TABLE_LEN - N)
+                un = noise_f * ts * self._noise[off : off + N]
+                if body_gain > 0:
+                    key = (mat, "scr")
+                    dense[key] = dense.get(key, 0.0) + body_gain * un
+                u = u + un
+            zr = res_state[2 * src] + 1j * res_state[2 * src + 1]
+            if f_res > 0 and 0 < eta_res < 2 and f_res < 0.45 * self._fs and (
+                    g_res > 0 or zr != 0):
+                p = np.exp((-np.pi * eta_res * f_res + 2j * np.pi * f_res) * ts)
+                pw = p**n  # p^0 .. p^N
+                yr = (pw[1:] * zr).imag  # ringing of the previous state
+                if u.any():
+                    h = pw[:N].imag
+                    conv = np.fft.irfft(np.fft.rfft(u, self._bank.nfft)
+                                        * np.fft.rfft(h, self._bank.nfft), self._bank.nfft)[:N]
+                    yr = yr + conv
+                    zr = pw[N] * zr + (pw[N - 1 :: -1][:N] * u).sum()
+                else:
+                    zr = pw[N] * zr
+                if abs(zr) < 1e-12:
+                    zr = 0.0
+                yr = g_res * yr
+                y = yr if y is None else y + yr
+                # the resonator state is stored unscaled: a gain change only rescales it
+            else:
+                zr = 0.0  # resonance switched off: it stops (no ringing state kept)
+            res_state[2 * src] = np.real(zr)
+            res_state[2 * src + 1] = np.imag(zr)
+        return y
+
+    # ------------------------------------------------------------------ outputs
+    def _calc_audio(self, context, output):
+        output.SetFromVector(context.get_discrete_state(self._s_block).value())
+
+    def _calc_buffer(self, context, output):
+        output.SetFromVector(np.concatenate(self.blocks(context))[-self._B :])
+
+    def _calc_count(self, context, output):
+        output.SetAtIndex(0, context.get_discrete_state(self._s_count).GetAtIndex(0) * self._N)
+
+
+def _bidx(i: int):
+    from pydrake.multibody.tree import BodyIndex  # noqa: PLC0415
+
+    return BodyIndex(i)
+
+
+def _find_body(plant, body_name: str, model_instance=None):
+    """Body by name ("body", "model::body", or name + model instance); ValueError if none."""
+    if not isinstance(body_name, str) or not body_name:
+        raise ValueError(f"body_name must be a non-empty string, got {body_name!r}")
+    all_bodies = [plant.get_body(_bidx(i)) for i in range(plant.num_bodies())]
+
+    def scoped(b):
+        return f"{plant.GetModelInstanceName(b.model_instance())}::{b.name()}"
+
+    if model_instance is not None:
+        mi = (plant.GetModelInstanceByName(model_instance)
+              if isinstance(model_instance, str) and plant.HasModelInstanceNamed(model_instance)
+              else model_instance)
+        if isinstance(mi, str):
+            names = sorted(plant.GetModelInstanceName(plant.get_body(_bidx(i)).model_instance())
+                           for i in range(plant.num_bodies()))
+            raise ValueError(f"model instance {model_instance!r} does not exist; allowed: "
+                             f"{', '.join(sorted(set(names)))}")
+        matches = [b for b in all_bodies if b.name() == body_name and b.model_instance() == mi]
+    elif "::" in body_name:
+        matches = [b for b in all_bodies if scoped(b) == body_name]
+    else:
+        matches = [b for b in all_bodies if b.name() == body_name]
+    if not matches:
+        raise ValueError(f"body {body_name!r}"
+                         + (f" in model instance {model_instance!r}" if model_instance else "")
+                         + " does not exist; allowed bodies: "
+                         + ", ".join(scoped(b) for b in all_bodies))
+    if len(matches) > 1:
+        raise ValueError(f"body name {body_name!r} is ambiguous ({', '.join(map(scoped, matches))})"
+                         "; pass model_instance or a 'model::body' name")
+    return matches[0]
+
+
+def AddContactMicrophone(builder, plant, body_name: str, model_instance=None,
+                         config: ContactMicrophoneConfig | None = None,
+                         material_lookup: MaterialLookup | Mapping[str, str] | None = None,
+                         name: str = "microphone", *, scene_graph=None,
+                         default_material: str = "pla",
+                         materials: Mapping[str, AcousticMaterial] | None = None,
+                         extra_body_names: Sequence[str] = ()) -> ContactMicrophone:
+    """Add a ContactMicrophone on ``body_name`` and connect it to ``plant``.
+
+    Args:
+        builder: the DiagramBuilder holding ``plant`` (finalized) and its SceneGraph.
+        plant: the MultibodyPlant.
+        body_name: the body carrying the microphone ("packing_base", or "model::body").
+        model_instance: model instance (name or index) of the body, if the name is ambiguous.
+        config: ContactMicrophoneConfig (defaults: 44.1 kHz, 10 ms blocks, 4 s buffer).
+        material_lookup: a MaterialLookup, or a mapping
+            {"<model_instance>::<geometry or body name>": material}, or None (all default).
+        name: the system's name (the station exports ``<name>.audio`` etc.).
+        scene_graph: the SceneGraph (found in ``builder`` when None).
+        default_material: material of geometries the mapping does not name.
+        materials: material table (default ``MATERIALS``) for a mapping lookup.
+        extra_body_names: more bodies heard at full strength (e.g. objects resting in a box).
+
+    Returns:
+        The ContactMicrophone (its ports ``audio``, ``audio_buffer``, ``sample_count`` and,
+        with external sources, the input ``external_excitation`` are left for the caller).
+    """
+    if scene_graph is None:
+        from pydrake.geometry import SceneGraph  # noqa: PLC0415
+
+        found = [s for s in builder.GetSystems() if isinstance(s, SceneGraph)]
+        if len(found) != 1:
+            raise ValueError(f"found {len(found)} SceneGraphs in the builder; pass scene_graph")
+        scene_graph = found[0]
+    body = _find_body(plant, body_name, model_instance)
+    extras = [_find_body(plant, n) for n in extra_body_names]
+    if not isinstance(material_lookup, MaterialLookup):
+        material_lookup = MaterialLookup(plant, scene_graph, material_lookup,
+                                         default=default_material,
+                                         materials=dict(materials) if materials else None)
+    mic = builder.AddSystem(ContactMicrophone(plant, scene_graph, body, config, material_lookup,
+                                              extra_bodies=extras))
+    mic.set_name(name)
+    builder.Connect(plant.get_contact_results_output_port(), mic.GetInputPort("contact_results"))
+    builder.Connect(plant.get_body_spatial_velocities_output_port(),
+                    mic.GetInputPort("body_spatial_velocities"))
+    builder.Connect(plant.get_body_poses_output_port(), mic.GetInputPort("body_poses"))
+    return mic
+
