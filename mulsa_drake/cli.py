@@ -57,6 +57,10 @@ def _add_run_parser(sub) -> None:
                     help="serve a live Meshcat view (open the printed URL); runs at real time")
     pk.add_argument("--replay", type=_out_path, default=None,
                     help="write a self-contained Meshcat HTML replay of the episode")
+    pk.add_argument("--tactile-video", type=_out_path, default=None, metavar="OUT.mp4",
+                    help="write both GelSight pads' images and pressure heat maps as a 30 fps video")
+    pk.add_argument("--tactile-png", type=_out_path, default=None, metavar="OUT.png",
+                    help="write a PNG snapshot of the pads at the strongest contact")
     pk.add_argument("--json", action="store_true", help="print exactly one JSON object with the outcome")
 
 
@@ -94,6 +98,7 @@ def cmd_run(args) -> int:
     scenario = _load_scenario(args)
     result = run_expert_episode(
         scenario, seed=args.seed, meshcat=args.meshcat, replay=args.replay,
+        tactile_video=args.tactile_video, tactile_png=args.tactile_png,
         log=(lambda m: print(m, file=sys.stderr)) if not args.json else None,
     )
     record = {
@@ -108,6 +113,9 @@ def cmd_run(args) -> int:
     }
     if args.replay:
         record["replay"] = str(args.replay)
+    for key in ("tactile_video", "tactile_png"):
+        if getattr(args, key):
+            record[key] = str(getattr(args, key))
     if args.json:
         print(json.dumps(record))
     else:
@@ -115,8 +123,9 @@ def cmd_run(args) -> int:
         print(f"{args.task} {record['base']} seed {args.seed}: {status} ({result.reason}) "
               f"after {result.sim_time:.1f} s simulated in {result.wall_time:.1f} s "
               f"(real-time factor {result.real_time_factor:.2f})")
-        if args.replay:
-            print(f"replay written to {args.replay}")
+        for what in ("replay", "tactile_video", "tactile_png"):
+            if getattr(args, what):
+                print(f"{what.replace('_', ' ')} written to {getattr(args, what)}")
     return 0
 
 

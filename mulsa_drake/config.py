@@ -16,6 +16,7 @@ from typing import Any
 from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
 
 from mulsa_drake import geometry as g
+from mulsa_drake.sensors.gelsight_render import GelSightConfig
 
 TASKS = ("packing", "pouring")
 
@@ -113,6 +114,20 @@ class PackingParams:
 
 
 @dataclass
+class GelSightParams:
+    """The two fingertip GelSight sensors (``gelsight_left``, ``gelsight_right``)."""
+
+    enabled: bool = True
+    sensor: GelSightConfig = field(default_factory=GelSightConfig)  # both pads; seeds differ
+
+    def validate(self) -> None:
+        try:
+            self.sensor.validate()
+        except ValueError as e:
+            raise ConfigError(f"gelsight.sensor: {e}") from None
+
+
+@dataclass
 class Scenario:
     """Everything needed to build a station and run an episode of a task."""
 
@@ -120,6 +135,7 @@ class Scenario:
     plant: PlantParams = field(default_factory=PlantParams)
     robot: RobotParams = field(default_factory=RobotParams)
     camera: CameraParams = field(default_factory=CameraParams)
+    gelsight: GelSightParams = field(default_factory=GelSightParams)
     packing: PackingParams = field(default_factory=PackingParams)
     policy_rate_hz: float = 10.0
 
@@ -129,6 +145,7 @@ class Scenario:
         self.plant.validate()
         self.robot.validate()
         self.camera.validate()
+        self.gelsight.validate()
         self.packing.validate()
         _check_positive("policy_rate_hz", self.policy_rate_hz)
         return self

@@ -40,9 +40,11 @@ def start_meshcat():
 
 def run_expert_episode(
     scenario: Scenario, *, seed: int, meshcat: bool = False, replay: str | Path | None = None,
+    tactile_video: str | Path | None = None, tactile_png: str | Path | None = None,
     log: Callable[[str], None] | None = None,
 ) -> Outcome:
-    """One scripted-expert episode; optionally live in Meshcat and/or saved as HTML."""
+    """One scripted-expert episode; optionally live in Meshcat, saved as an HTML
+    replay, and with the GelSight pads' images written as a video / PNG snapshot."""
     mc = start_meshcat() if (meshcat or replay) else None
     if mc is not None and meshcat and log:
         log(f"Meshcat is serving the live view at {mc.web_url()}")
@@ -50,7 +52,16 @@ def run_expert_episode(
     loop = EpisodeLoop(station, expert_for(station), task_for(scenario))
     if meshcat:
         loop.simulator.set_target_realtime_rate(1.0)
-    outcome = loop.run(seed, record_meshcat=mc is not None)
+    observers = []
+    tactile = None
+    if tactile_video or tactile_png:
+        from mulsa_drake.media import TactileRecorder
+
+        tactile = TactileRecorder(station, video=tactile_video, png=tactile_png)
+        observers.append((tactile.rate_hz, tactile))
+    outcome = loop.run(seed, record_meshcat=mc is not None, observers=observers)
     if replay is not None:
         write_text_atomic(replay, mc.StaticHtml())
+    if tactile is not None:
+        outcome.info["files"] = [str(p) for p in tactile.finish()]
     return outcome

@@ -164,11 +164,44 @@ def bump_boxes(base: str) -> list[Box]:
 
 
 # --- Real-object box (Table 2): a glass into a crowded box ------------------------------
+# The box (frame B at the centre of its top opening) holds, around the free slot
+# in its middle: a plastic plate (hard) lying on a stack over the left part of the
+# slot, a stuffed toy (soft) filling the right part below the plate's level, a thin
+# metal board (hard) standing behind the slot, and a towel (soft) on the floor.
+# A glass at the slot centre first meets the plate: a person backs off and moves
+# away from it (-y), meets the toy, squeezes it, and reaches the insertion depth.
 GLASS_RADIUS = 0.030
 GLASS_HEIGHT = 0.100
 GLASS_MASS = 0.150
 GLASS_GRASP_FROM_TOP = 0.025
-BOX_INNER = (0.160, 0.140)  # x, y inner size
+GLASS_MODULUS = 5.0e7
+BOX_INNER_HALF = (0.080, 0.075)  # x, y half sizes of the box's inside
 BOX_DEPTH = 0.100
-BOX_RIM_HEIGHT = 0.110
+BOX_WALL = 0.005
 REAL_INSERTION_DEPTH = 0.060
+REAL_RESPONSE_SHIFT = 0.020
+TOY_MODULUS = 5.0e3  # Pa: a stuffed toy squeezes easily
+TOWEL_MODULUS = 2.0e4
+SOFT_DISSIPATION = 30.0
+# Hard objects a person avoids, with the direction (in B) that moves the glass away.
+REAL_AVOID_DIRECTION = {"plastic_plate": (0, -1), "metal_board": (-1, 0)}
+
+
+def real_objects_boxes() -> list[Box]:
+    hx, hy, d, t = BOX_INNER_HALF[0], BOX_INNER_HALF[1], BOX_DEPTH, BOX_WALL
+    card = (0.76, 0.60, 0.40, 1.0)
+    return [
+        _span_box("box_floor", -hx - t, hx + t, -hy - t, hy + t, -d - t, -d, material="wood", color=card),
+        _span_box("box_front", -hx - t, -hx, -hy - t, hy + t, -d, 0.0, material="wood", color=card),
+        _span_box("box_back", hx, hx + t, -hy - t, hy + t, -d, 0.0, material="wood", color=card),
+        _span_box("box_right", -hx, hx, -hy - t, -hy, -d, 0.0, material="wood", color=card),
+        _span_box("box_left", -hx, hx, hy, hy + t, -d, 0.0, material="wood", color=card),
+        _span_box("towel", -hx, 0.038, -hy, hy, -d, -0.085, material="fabric", color=(0.35, 0.55, 0.80, 1.0)),
+        _span_box("metal_board", 0.038, 0.041, -hy, hy, -d, -0.020, material="metal_sheet",
+                  color=(0.62, 0.64, 0.68, 1.0)),
+        _span_box("plate_stack", -hx, 0.038, 0.040, hy, -0.085, -0.033, material="wood", color=card),
+        _span_box("plastic_plate", -0.060, 0.036, 0.012, hy, -0.033, -0.030, material="plastic_plate",
+                  color=(0.95, 0.95, 0.98, 1.0)),
+        _span_box("stuffed_toy", -hx, 0.038, -hy, -0.012, -0.085, -0.040, material="stuffed_toy",
+                  color=(0.85, 0.45, 0.50, 1.0)),
+    ]

@@ -23,6 +23,16 @@ outputs
   ``command.displacement``         (d,) accumulated commanded displacement s
   ``command.step``                 (d,) the Cartesian step of the last tick
   ``camera.rgb_image``             ImageRgba8U (320 x 240 by default), if the camera is on
+  ``gelsight_left.tactile_image``  ImageRgb8U (400 x 300), GelSight RGB image at 30 Hz; likewise
+  ``gelsight_right.tactile_image`` for the right pad (see mulsa_drake.sensors.gelsight):
+  ``gelsight_left.pressure_map``   ImageDepth32F, contact pressure (Pa) on the same grid
+  ``gelsight_right.pressure_map``
+  ``gelsight_left.marker_displacement``   (10 x 14 x 3,) marker displacements (mm) in the pad frame
+  ``gelsight_right.marker_displacement``
+  ``gelsight_left.contact_wrench`` (6,) [torque; force] on the pad in its sensing frame
+  ``gelsight_right.contact_wrench``
+  ``object.force_W``               (3,) N, contact force of the scene on the held object
+                                   (what the grasp feels beyond the object's weight; privileged)
   ``plant.contact_results``        ContactResults (privileged, for analysis and sensors)
   ``plant.body_poses``             body poses (privileged)
   ``plant.state``                  full plant state (privileged)
@@ -64,6 +74,10 @@ from mulsa_drake.control.cartesian import ActionSpace, CartesianDisplacementComm
 from mulsa_drake.control.gripper import GripperForceController
 from mulsa_drake.paths import add_model_packages, model_url
 from mulsa_drake.sensors.camera import add_rgb_camera
+from mulsa_drake.sensors.gelsight import AddGelSightSensor
+from mulsa_drake.sensors.gelsight_render import config_replace
+
+GELSIGHT_PORTS = ("tactile_image", "pressure_map", "marker_displacement", "contact_wrench")
 
 
 class FramePose(LeafSystem):
@@ -230,6 +244,17 @@ def build_station(scenario: Scenario, *, meshcat: Meshcat | None = None) -> Stat
         camera = add_rgb_camera(builder, scene_graph, scenario.camera, renderer="vtk")
         systems["camera"] = camera
         builder.ExportOutput(camera.color_image_output_port(), "camera.rgb_image")
+
+    if scenario.gelsight.enabled:
+        for i, side in enumerate(("left", "right")):
+            config = config_replace(scenario.gelsight.sensor, seed=2 * scenario.gelsight.sensor.seed + i)
+            sensor = AddGelSightSensor(
+                builder, plant, scene_graph, f"panda_{side}finger", "gelsight_pad", f"gelsight_{side}",
+                config, name=f"gelsight_{side}", model_instance=hand,
+            )
+            systems[f"gelsight_{side}"] = sensor
+            for port in GELSIGHT_PORTS:
+                builder.ExportOutput(sensor.GetOutputPort(port), f"gelsight_{side}.{port}")
 
     task.add_task_systems(builder, plant, scene_graph, scene, scenario, systems)
 

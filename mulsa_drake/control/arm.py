@@ -21,14 +21,18 @@ from pydrake.multibody.inverse_kinematics import (
 )
 from pydrake.multibody.math import SpatialVelocity
 from pydrake.multibody.plant import MultibodyPlant
-from pydrake.multibody.tree import FixedOffsetFrame, SpatialInertia, UnitInertia
+from pydrake.multibody.tree import (
+    FixedOffsetFrame,
+    JacobianWrtVariable,
+    SpatialInertia,
+    UnitInertia,
+)
 from pydrake.planning import (
     DofMask,
     JointLimits,
     RobotDiagramBuilder,
     SceneGraphCollisionChecker,
 )
-from pydrake.multibody.tree import JacobianWrtVariable
 from pydrake.systems.controllers import InverseDynamics
 from pydrake.systems.framework import BusValue, LeafSystem
 
@@ -73,7 +77,7 @@ def make_control_model(payload_mass: float, p_FlangePayload: np.ndarray) -> Cont
     )
     plant.WeldFrames(flange, payload.body_frame(), RigidTransform(p_FlangePayload))
     X_FlangeTcp = RigidTransform(RotationMatrix.MakeZRotation(g.HAND_YAW_ON_FLANGE), [0, 0, g.FINGERTIP_Z])
-    tcp = plant.AddFrame(FixedOffsetFrame(TCP_FRAME, flange, X_FlangeTcp))
+    plant.AddFrame(FixedOffsetFrame(TCP_FRAME, flange, X_FlangeTcp))
     plant.Finalize()
     diagram = builder.Build()
     checker = SceneGraphCollisionChecker(

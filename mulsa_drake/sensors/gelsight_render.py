@@ -11,13 +11,12 @@ Grid convention (all images): the camera looks at the gel from behind, along +z_
 centre is the sensing-frame origin So.
 """
 
-from __future__ import annotations
 
 import dataclasses
 import functools
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -75,15 +74,15 @@ class GelSightConfig:
     make the two agree; see docs/gelsight.md); 'field': use the reported field as is."""
     blur_sigma_mm: float = 0.6
     """Gaussian spreading of the elastomer applied to indentation and shear fields, mm."""
-    light_azimuths_deg: tuple[float, ...] = (90.0, 210.0, 330.0)
+    light_azimuths_deg: list[float] = field(default_factory=lambda: [90.0, 210.0, 330.0])
     """Azimuth of each light about +z_S, measured from +x_S towards +y_S, degrees."""
     light_elevation_deg: float = 30.0
     """Elevation of the lights above the gel plane (grazing illumination), degrees, (0, 90)."""
-    light_colors: tuple[tuple[float, float, float], ...] = (
-        (1.0, 0.0, 0.0),
-        (0.0, 1.0, 0.0),
-        (0.0, 0.0, 1.0),
-    )
+    light_colors: list[list[float]] = field(default_factory=lambda: [
+        [1.0, 0.0, 0.0],
+        [0.0, 1.0, 0.0],
+        [0.0, 0.0, 1.0],
+    ])
     """RGB colour (each component in [0, 1]) of each light, same order as the azimuths."""
     light_gain: float = 150.0
     """Image levels (0..255) per unit change of cos(incidence) of a light (Lambertian)."""

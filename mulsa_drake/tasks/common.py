@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import os
 import sys
 import time
 from dataclasses import asdict, dataclass, field
+from fractions import Fraction
 
 import numpy as np
 from pydrake.common.value import AbstractValue
@@ -98,6 +100,9 @@ def connect_policy(station, policy: LeafSystem):
     return diagram
 
 
+_LIBC = ctypes.CDLL(None)
+
+
 @contextlib.contextmanager
 def native_stdout_silenced():
     """Sends C-level stdout to /dev/null (OSQP, used by diff IK, prints on fd 1).
@@ -116,6 +121,7 @@ def native_stdout_silenced():
         os.dup2(devnull, fd)
         yield
     finally:
+        _LIBC.fflush(None)  # C stdio buffers what OSQP printed: drop it into /dev/null
         os.dup2(saved, fd)
         os.close(saved)
         os.close(devnull)
@@ -139,7 +145,14 @@ class EpisodeLoop:
     def station_context(self):
         return self.station.diagram.GetMyMutableContextFromRoot(self.context)
 
-    def run(self, seed: int, *, on_tick=None, record_meshcat: bool = False) -> Outcome:
+    def run(self, seed: int, *, on_tick=None, observers=(), record_meshcat: bool = False) -> Outcome:
+        """Runs one episode from ``seed``.
+
+        ``on_tick(context)`` is called after every policy tick; ``observers`` is a
+        sequence of ``(rate_hz, callback(context))`` called at each multiple of
+        1/rate_hz (after that instant's events, so sensors sampled then are fresh),
+        e.g. to record 30 Hz tactile frames.
+        """
         self.context.SetTime(0.0)
         self.diagram.SetDefaultContext(self.context)
         start = self.task.reset(self.station, self.context, seed)
@@ -150,20 +163,30 @@ class EpisodeLoop:
             vis.DeleteRecording()
             vis.StartRecording(False)
         self.simulator.Initialize()
-        period = 1.0 / self.station.scenario.policy_rate_hz
+        tick = Fraction(1) / Fraction(self.station.scenario.policy_rate_hz).limit_denominator(1000)
+        schedules = [(Fraction(1) / Fraction(r).limit_denominator(1000), cb) for r, cb in observers]
         limit = self.task.time_limit(self.station)
         wall0 = time.perf_counter()
         outcome = None
-        k = 0
+        t = Fraction(0)
+        for _, cb in schedules:
+            cb(self.context)
         while outcome is None:
-            k += 1
-            t = k * period
+            candidates = [(t // tick + 1) * tick] + [(t // p + 1) * p for p, _ in schedules]
+            t = min(candidates)
             with native_stdout_silenced():
-                self.simulator.AdvanceTo(t)
+                self.simulator.AdvanceTo(float(t))
+                if schedules:
+                    self.simulator.AdvancePendingEvents()
+            for period, cb in schedules:
+                if t % period == 0:
+                    cb(self.context)
+            if t % tick != 0:
+                continue
             if on_tick is not None:
                 on_tick(self.context)
             outcome = self.task.check(self.station, self.context)
-            if outcome is None and t >= limit - 1e-9:
+            if outcome is None and float(t) >= limit - 1e-9:
                 outcome = Outcome(False, "timeout")
         outcome.sim_time = self.context.get_time()
         outcome.wall_time = time.perf_counter() - wall0

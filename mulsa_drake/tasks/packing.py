@@ -12,6 +12,9 @@ the straight way down, each base in its own way (see ``mulsa_drake.geometry``):
   squeezes the sponge and inserts; moving +x lands on the hard step.
 * ``back_flat``: a flat shelf over the back half (+x). Response: move -x, insert.
 * ``left_flat``: a flat shelf over the left half (+y). Response: move -y, insert.
+* ``real_objects``: the paper's crowded box (Table 2): a glass must go in among a
+  plastic plate and a thin metal board (hard: avoid) and a stuffed toy and a
+  towel (soft: may be squeezed).
 
 So every response fails on some other base, hard and soft slanted feel alike at
 first contact (they differ in sound), the two flat bumps tilt the peg in the
@@ -30,10 +33,10 @@ from dataclasses import dataclass
 
 import numpy as np
 from pydrake.common.value import AbstractValue
-from pydrake.geometry import Box as BoxShape
 from pydrake.geometry import AddContactMaterial, AddRigidHydroelasticProperties, ProximityProperties
+from pydrake.geometry import Box as BoxShape
 from pydrake.math import RigidTransform, RotationMatrix
-from pydrake.multibody.plant import CoulombFriction
+from pydrake.multibody.plant import ContactResults, CoulombFriction
 from pydrake.systems.framework import LeafSystem
 
 from mulsa_drake import geometry as g
@@ -62,29 +65,33 @@ class PackingScene:
     object_radius: float
     object_half_length: float
     insertion_depth: float
-    pocket_half: float
+    opening_half_xy: tuple[float, float]  # half sizes of the opening the object must enter
 
 
 def add_scene(plant, parser, scenario) -> PackingScene:
-    """Adds the table, the base for ``scenario.packing.base`` and the peg."""
+    """Adds the table, the base for ``scenario.packing.base`` and the held object."""
     base = scenario.packing.base
-    if base == "real_objects":
-        raise ValueError("packing base 'real_objects' is not available yet; "
-                         f"allowed: {', '.join(g.PRINTED_BASES)}")
     _add_table(plant)
     base_instance = parser.AddModels(url=model_url(f"packing/base_{base}.sdf"))[0]
     base_body = plant.GetBodyByName("packing_base", base_instance)
-    X_WB = RigidTransform([g.BASE_POSITION_W[0], g.BASE_POSITION_W[1], g.BASE_RIM_HEIGHT])
+    if base == "real_objects":
+        rim = g.BOX_DEPTH + g.BOX_WALL
+        name, radius, length, mass = "glass", g.GLASS_RADIUS, g.GLASS_HEIGHT, g.GLASS_MASS
+        from_top, depth, opening = g.GLASS_GRASP_FROM_TOP, g.REAL_INSERTION_DEPTH, g.BOX_INNER_HALF
+    else:
+        rim = g.BASE_RIM_HEIGHT
+        name, radius, length, mass = "peg", g.PEG_RADIUS, g.PEG_LENGTH, g.PEG_MASS
+        from_top, depth, opening = g.PEG_GRASP_FROM_TOP, g.INSERTION_DEPTH, (g.POCKET_HALF, g.POCKET_HALF)
+    X_WB = RigidTransform([g.BASE_POSITION_W[0], g.BASE_POSITION_W[1], rim])
     plant.WeldFrames(plant.world_frame(), base_body.body_frame(), X_WB)
-    peg_instance = parser.AddModels(url=model_url("packing/peg.sdf"))[0]
-    peg_body = plant.GetBodyByName("peg", peg_instance)
-    X_TO = RigidTransform([0.0, 0.0, g.PEG_LENGTH / 2 - g.PEG_GRASP_FROM_TOP])
+    obj_instance = parser.AddModels(url=model_url(f"packing/{name}.sdf"))[0]
+    obj_body = plant.GetBodyByName(name, obj_instance)
+    X_TO = RigidTransform([0.0, 0.0, length / 2 - from_top])
     return PackingScene(
         base_name=base, base_instance=base_instance, base_body=base_body,
-        object_instance=peg_instance, object_body=peg_body, X_WB=X_WB, X_TO=X_TO,
-        held_object_mass=g.PEG_MASS, object_radius=g.PEG_RADIUS,
-        object_half_length=g.PEG_LENGTH / 2, insertion_depth=g.INSERTION_DEPTH,
-        pocket_half=g.POCKET_HALF,
+        object_instance=obj_instance, object_body=obj_body, X_WB=X_WB, X_TO=X_TO,
+        held_object_mass=mass, object_radius=radius, object_half_length=length / 2,
+        insertion_depth=depth, opening_half_xy=tuple(opening),
     )
 
 
@@ -183,7 +190,7 @@ class PackingTask:
     def check(self, station, root_context) -> Outcome | None:
         m = self.measure(station, root_context)
         scene = station.scene
-        inside = max(abs(v) for v in m["tip_offset_xy"]) < scene.pocket_half
+        inside = all(abs(v) < h for v, h in zip(m["tip_offset_xy"], scene.opening_half_xy))
         if m["force"] > self.params.force_limit:
             return Outcome(False, "excessive_force", info=m)
         if m["slip"] > self.params.slip_limit:
@@ -222,12 +229,13 @@ def _zero_velocity():
 # --------------------------------------------------------------------------------------
 # Scripted policies: the expert and the single responses it is built from.
 
-RESPONSES = ("push", "avoid_back", "avoid_front", "avoid_right")
+RESPONSES = ("push", "avoid_back", "avoid_front", "avoid_right", "by_contact")
 EXPERT_RESPONSE = {
     "soft_slanted": "push",  # squeeze the sponge
     "hard_slanted": "avoid_back",  # slide +x along the slope past its end
     "back_flat": "avoid_front",  # the shelf is at the back: move -x
     "left_flat": "avoid_right",  # the shelf is on the left: move -y
+    "real_objects": "by_contact",  # avoid what is hard, squeeze what is soft
 }
 _SHIFT = {"avoid_back": (1, 0), "avoid_front": (-1, 0), "avoid_right": (0, -1)}
 
@@ -237,26 +245,30 @@ ALIGN, DESCEND, BACK_OFF, SHIFT, INSERT = range(5)
 class ScriptedPackingPolicy(LeafSystem):
     """A person's packing strategy as a 10 Hz state machine.
 
-    Align the peg above the pocket centre (from where the base is seen), descend
-    until contact is felt (the load the grasp carries rises above
-    ``contact_threshold``), then respond: ``push`` keeps descending (squeezes a
-    soft bump); ``avoid_*`` backs off 2 mm and shifts ``shift`` (20 mm) in its
-    direction before inserting. ``response=None`` picks the expert's response for
-    the base (the expert knows the base, as the paper's demonstrators did), and
+    Align the object above the opening's centre (where the base is seen),
+    descending meanwhile while well above it; descend until contact is felt (the
+    load the grasp carries rises above ``contact_threshold``), then respond:
+    ``push`` keeps descending (squeezes a soft bump); ``avoid_*`` backs off 2 mm and
+    shifts ``shift`` in its direction before inserting; ``by_contact`` (the
+    real-object box) looks at what was touched: a hard object is avoided in the
+    direction that leads away from it, a soft one is squeezed, and this repeats at
+    every new hard contact. ``response=None`` picks the expert's response for the
+    base (the expert knows the base, as the paper's demonstrators did), and
     ``react=False`` ignores contact entirely (the blind straight-down policy).
 
     DART-style variation (seeded): the alignment target is perturbed by up to
-    ``align_noise`` and with probability ``noise_prob`` a tick's action is
+    ``align_noise`` and with probability ``noise_prob`` a tick's x/y action is
     replaced by a random one during alignment and insertion.
 
-    Inputs ``panda.tcp_pose_measured``, ``object.force_W``; output ``action`` (3).
-    State (abstract): phase, counters, target and RNG state.
+    Inputs ``panda.tcp_pose_measured``, ``object.force_W`` (and
+    ``plant.contact_results`` for ``by_contact``); output ``action`` (3).
+    State: abstract memory (phase, counters, target, RNG) and the action.
     """
 
     def __init__(self, scene: PackingScene, *, response: str | None = None, react: bool = True,
                  rate_hz: float = 10.0, step: float = 5e-4, contact_threshold: float = 2.0,
-                 shift: float = g.RESPONSE_SHIFT, align_noise: float = 0.0008, noise_prob: float = 0.05,
-                 approach_clearance: float = 0.008):
+                 shift: float | None = None, align_noise: float = 0.0008, noise_prob: float = 0.05,
+                 approach_clearance: float = 0.008, scene_graph=None, plant=None):
         super().__init__()
         if response is None:
             if scene.base_name not in EXPERT_RESPONSE:
@@ -264,6 +276,8 @@ class ScriptedPackingPolicy(LeafSystem):
             response = EXPERT_RESPONSE[scene.base_name]
         if response not in RESPONSES:
             raise ValueError(f"unknown response {response!r}; allowed: {', '.join(RESPONSES)}")
+        if shift is None:
+            shift = g.REAL_RESPONSE_SHIFT if scene.base_name == "real_objects" else g.RESPONSE_SHIFT
         self.response = response
         self._react = react
         self._step = step
@@ -276,6 +290,12 @@ class ScriptedPackingPolicy(LeafSystem):
         self._p_TTip = scene.X_TO @ np.array([0.0, 0.0, scene.object_half_length])
         self.DeclareAbstractInputPort("panda.tcp_pose_measured", AbstractValue.Make(RigidTransform()))
         self.DeclareVectorInputPort("object.force_W", 3)
+        self._hard = {}
+        if response == "by_contact":
+            if scene_graph is None or plant is None:
+                raise ValueError("response 'by_contact' needs the station's plant and scene_graph")
+            self._hard, self._object_geometries = _hard_geometries(plant, scene_graph, scene)
+            self.DeclareAbstractInputPort("plant.contact_results", AbstractValue.Make(ContactResults()))
         self._mem = self.DeclareAbstractState(AbstractValue.Make(self._initial_memory(0)))
         self._action = self.DeclareDiscreteState(3)
         self.DeclarePeriodicUnrestrictedUpdateEvent(1.0 / rate_hz, 0.0, self._update)
@@ -284,47 +304,66 @@ class ScriptedPackingPolicy(LeafSystem):
     def _initial_memory(self, seed: int) -> dict:
         rng = np.random.default_rng([seed, 2])
         return {
-            "phase": ALIGN, "count": 0,
+            "phase": ALIGN, "count": 0, "shift_dir": (0, 0), "avoided": (),
             "target_xy": self._p_target[:2] + rng.uniform(-self._align_noise, self._align_noise, 2),
-            "rng": rng.bit_generator.state, "baseline": None,
+            "rng": rng.bit_generator.state,
         }
 
     def reset(self, context, seed: int) -> None:
         context.get_mutable_abstract_state(int(self._mem)).set_value(self._initial_memory(seed))
         context.get_mutable_discrete_state(self._action).SetFromVector(np.zeros(3))
 
+    def _touched_hard(self, context) -> str | None:
+        """Name of a hard object the held object touches now (by_contact only)."""
+        results = self.get_input_port(2).Eval(context)
+        for i in range(results.num_hydroelastic_contacts()):
+            surface = results.hydroelastic_contact_info(i).contact_surface()
+            for mine, other in ((surface.id_M(), surface.id_N()), (surface.id_N(), surface.id_M())):
+                if mine in self._object_geometries and other in self._hard:
+                    return self._hard[other]
+        return None
+
+    def _contact_response(self, context, mem) -> tuple[str, tuple[int, int]]:
+        if self.response != "by_contact":
+            return self.response, _SHIFT.get(self.response, (0, 0))
+        hard = self._touched_hard(context)
+        if hard is None or hard in mem["avoided"]:
+            return "push", (0, 0)
+        mem["avoided"] = tuple(mem["avoided"]) + (hard,)
+        return "avoid", g.REAL_AVOID_DIRECTION[hard]
+
     def _update(self, context, state):
         mem = dict(context.get_abstract_state(int(self._mem)).get_value())
         rng = np.random.default_rng()
         rng.bit_generator.state = mem["rng"]
         X_WT = self.get_input_port(0).Eval(context)
-        force = self.get_input_port(1).Eval(context)
-        load = float(np.linalg.norm(force))
-        p_tcp = X_WT.translation()
+        load = float(np.linalg.norm(self.get_input_port(1).Eval(context)))
         a = np.zeros(3)
         phase = mem["phase"]
-        err = mem["target_xy"] - p_tcp[:2]
+        err = mem["target_xy"] - X_WT.translation()[:2]
         if phase == ALIGN:
             a[:2] = np.where(np.abs(err) > 0.6 * self._step, np.sign(err), 0.0)
-            # Descend at the same time while the tip is well above the rim.
             tip_height = (X_WT @ self._p_TTip)[2] - self._p_target[2]
             if tip_height > self._approach_clearance:
                 a[2] = -1
             if not a[:2].any():
                 phase = DESCEND
-        if phase == DESCEND:
-            a[2] = -1
-            if self._react and load > self._threshold:
-                phase = INSERT if self.response == "push" else BACK_OFF
-                mem["count"] = 0
+        contact = self._react and load > self._threshold
+        if phase == DESCEND or (phase == INSERT and contact and self.response == "by_contact"):
+            a[:] = [0, 0, -1]
+            if contact:
+                kind, direction = self._contact_response(context, mem)
+                if kind == "push":
+                    phase = INSERT
+                else:
+                    phase, mem["count"], mem["shift_dir"] = BACK_OFF, 0, tuple(direction)
         if phase == BACK_OFF:
-            a[:] = 0
-            a[2] = 1
+            a[:] = [0, 0, 1]
             mem["count"] += 1
             if mem["count"] >= 4:
                 phase, mem["count"] = SHIFT, 0
         if phase == SHIFT:
-            dx, dy = _SHIFT[self.response]
+            dx, dy = mem["shift_dir"]
             a[:] = [dx, dy, 0]
             mem["count"] += 1
             if mem["count"] >= self._shift_ticks:
@@ -339,7 +378,22 @@ class ScriptedPackingPolicy(LeafSystem):
         state.get_mutable_discrete_state(self._action).SetFromVector(a)
 
 
+def _hard_geometries(plant, scene_graph, scene: PackingScene):
+    """GeometryIds of the base's hard objects (name by id) and of the held object."""
+    inspector = scene_graph.model_inspector()
+    hard, mine = {}, set()
+    for gid in inspector.GetAllGeometryIds():
+        body = plant.GetBodyFromFrameId(inspector.GetFrameId(gid))
+        name = inspector.GetName(gid).split("::")[-1]
+        if body.index() == scene.base_body.index() and name in g.REAL_AVOID_DIRECTION:
+            hard[gid] = name
+        if body.index() == scene.object_body.index():
+            mine.add(gid)
+    return hard, mine
+
+
 def make_expert(station, **kw) -> ScriptedPackingPolicy:
     """The scripted expert for the station's base (stands in for the human demos)."""
     return ScriptedPackingPolicy(station.scene, rate_hz=station.scenario.policy_rate_hz,
-                                 step=station.scenario.packing.step, **kw)
+                                 step=station.scenario.packing.step, plant=station.plant,
+                                 scene_graph=station.scene_graph, **kw)

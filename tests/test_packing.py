@@ -1,0 +1,113 @@
+"""Dense packing: the expert, the information design of the bases, the CLI contract."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from mulsa_drake.station import build_station
+from mulsa_drake.tasks import packing
+from mulsa_drake.tasks.common import EpisodeLoop
+
+SEEDS = list(range(100, 110))
+OTHER_BASES = {
+    "hard_slanted": ["soft_slanted", "back_flat", "left_flat"],
+    "soft_slanted": ["hard_slanted", "back_flat", "left_flat"],
+    "back_flat": ["hard_slanted", "soft_slanted", "left_flat"],
+    "left_flat": ["hard_slanted", "soft_slanted", "back_flat"],
+}
+
+
+def _loop(scenario, policy_factory):
+    st = build_station(scenario)
+    return EpisodeLoop(st, policy_factory(st), packing.PackingTask(scenario))
+
+
+@pytest.mark.parametrize("base", ["hard_slanted", "soft_slanted", "back_flat", "left_flat"])
+def test_expert_succeeds_on_every_seed(base, packing_scenario_factory):
+    loop = _loop(packing_scenario_factory(base), packing.make_expert)
+    outcomes = [loop.run(seed) for seed in SEEDS]
+    failures = [(s, o.reason) for s, o in zip(SEEDS, outcomes) if not o.success]
+    assert not failures, f"expert failed on {base}: {failures}"
+    for o in outcomes:
+        assert o.info["depth"] >= loop.station.scene.insertion_depth
+
+
+@pytest.mark.parametrize("base", ["hard_slanted", "soft_slanted", "back_flat", "left_flat"])
+def test_each_response_fails_on_some_other_base(base, packing_scenario_factory):
+    """The response right for ``base`` fails on at least one other base."""
+    response = packing.EXPERT_RESPONSE[base]
+    results = {}
+    for other in OTHER_BASES[base]:
+        loop = _loop(packing_scenario_factory(other),
+                     lambda st: packing.ScriptedPackingPolicy(st.scene, response=response))
+        results[other] = loop.run(SEEDS[0])
+    failed = {b: o.reason for b, o in results.items() if not o.success}
+    assert failed, f"response {response!r} of {base} succeeded everywhere: {results}"
+
+
+def test_responses_exclude_each_other_on_the_slanted_pair(packing_scenario_factory):
+    """Hard and soft slanted need opposite responses (audio will tell them apart)."""
+    push_on_hard = _loop(packing_scenario_factory("hard_slanted"),
+                         lambda st: packing.ScriptedPackingPolicy(st.scene, response="push")).run(101)
+    avoid_on_soft = _loop(packing_scenario_factory("soft_slanted"),
+                          lambda st: packing.ScriptedPackingPolicy(st.scene, response="avoid_back")).run(101)
+    assert not push_on_hard.success and not avoid_on_soft.success
+
+
+@pytest.mark.parametrize("base, should_pass", [
+    ("hard_slanted", False), ("back_flat", False), ("left_flat", False), ("soft_slanted", True),
+])
+def test_blind_straight_down_policy(base, should_pass, packing_scenario_factory):
+    loop = _loop(packing_scenario_factory(base),
+                 lambda st: packing.ScriptedPackingPolicy(st.scene, response="push", react=False))
+    outcome = loop.run(SEEDS[1])
+    assert outcome.success == should_pass, outcome
+
+
+def test_run_packing_json_contract():
+    out = subprocess.run(
+        [sys.executable, "-m", "mulsa_drake.cli", "run", "packing", "--base", "left_flat",
+         "--seed", "3", "--no-camera", "--json"],
+        capture_output=True, text=True, timeout=600,
+    )
+    assert out.returncode == 0, out.stderr
+    lines = [ln for ln in out.stdout.splitlines() if ln.strip()]
+    assert len(lines) == 1, out.stdout
+    record = json.loads(lines[0])
+    assert {"task", "base", "seed", "success", "reason", "duration", "sim_time"} <= set(record)
+    assert record["task"] == "packing" and record["base"] == "left_flat" and record["seed"] == 3
+    assert record["success"] is True and record["reason"] == "inserted"
+
+
+@pytest.mark.parametrize("args, fragment", [
+    (["--base", "round_hole"], "invalid choice: 'round_hole'"),
+    (["--seed", "-4"], "seed must be a non-negative integer, got -4"),
+    (["--seed", "x"], "seed must be a non-negative integer"),
+])
+def test_run_packing_bad_input(args, fragment):
+    out = subprocess.run([sys.executable, "-m", "mulsa_drake.cli", "run", "packing", *args],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2
+    assert fragment in out.stderr
+    assert "Traceback" not in out.stderr
+
+
+def test_run_packing_malformed_yaml(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("packing: [1,\n")
+    out = subprocess.run([sys.executable, "-m", "mulsa_drake.cli", "run", "packing", "--scenario", str(bad)],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and "malformed YAML" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_help_explains_itself():
+    for args in (["--help"], ["run", "--help"], ["run", "packing", "--help"]):
+        out = subprocess.run([sys.executable, "-m", "mulsa_drake.cli", *args],
+                             capture_output=True, text=True, timeout=60)
+        assert out.returncode == 0 and "usage: mulsa" in out.stdout
+    out = subprocess.run([sys.executable, "-m", "mulsa_drake.cli", "run", "packing", "--help"],
+                         capture_output=True, text=True, timeout=60)
+    for flag in ("--base", "--seed", "--meshcat", "--replay", "--json"):
+        assert flag in out.stdout
