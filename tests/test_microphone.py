@@ -114,13 +114,17 @@ def build_scene(commands, *, config=None, time_step=0.002, mapping=MAPPING, mic=
     return sim, plant, microphone
 
 
-def strike(x, v, gap, y=0.0):
-    """Peg above (x, y), its bottom ``gap`` above the block top, driven down at speed v."""
+def strike(x, v, gap, y=0.0, kd=500.0):
+    """Peg above (x, y), its bottom ``gap`` above the block top, driven down at speed v.
+
+    Velocity control with damping kd: the peg descends at v + m g / kd (1 mm/s of sag) and,
+    once stopped, presses with kd v + m g.
+    """
     return dict(x0=x, y=y, z0=TOP + PEG_HALF + gap, x_ctrl=(2000.0, 100.0, x, 0.0),
-                z_ctrl=(0.0, 20.0, 0.0, -v))
+                z_ctrl=(0.0, kd, 0.0, -v))
 
 
-def slide(force, v=0.05, x0=HARD_X - 0.02, y=0.0, kp=500.0):
+def slide(force, v=0.005, x0=HARD_X - 0.02, y=0.0, kp=500.0):
     """Peg resting on the hard block, pressed by a spring force ``force`` and dragged in +x."""
     z_touch = TOP + PEG_HALF
     return dict(x0=x0, y=y, z0=z_touch, x_ctrl=(0.0, 1000.0, 0.0, v),
@@ -166,10 +170,11 @@ def test_free_motion_is_silent():
 
 
 def _strike_audio(x, seed, y_rail=0.0):
+    """A robot-speed strike (1-3 mm/s from 0.1-0.5 mm above), varied with the seed."""
     rng = np.random.default_rng(seed)
-    v, gap = rng.uniform(0.04, 0.12), rng.uniform(0.005, 0.03)
+    v, gap = rng.uniform(0.001, 0.003), rng.uniform(0.0001, 0.0005)
     sim, _, mic = build_scene([strike(x, v, gap, y=y_rail)], config=quiet(seed=seed))
-    return record(sim, mic, 0.5)
+    return record(sim, mic, 0.6)
 
 
 def test_hard_strike_is_brighter_sharper_and_louder_than_sponge():
@@ -192,7 +197,7 @@ def test_sliding_sound_grows_with_pressing_force():
     # mu * slip speed) and chatter; the lagged approximation slides smoothly, so this tests the
     # scraping model rather than chatter impacts.
     energies = []
-    for force in (2.0, 5.0, 10.0):
+    for force in (1.0, 2.0, 4.0):
         sim, plant, mic = build_scene([slide(force)], config=quiet(), approximation="lagged")
         y = record(sim, mic, 0.4)
         energies.append(np.sum(y[int(0.15 * FS):] ** 2))  # steady sliding only
@@ -200,8 +205,23 @@ def test_sliding_sound_grows_with_pressing_force():
             plant.GetMyContextFromRoot(sim.get_context()))
         assert results.num_hydroelastic_contacts() == 1  # still on the block
     assert energies[0] > 0 and energies[0] < energies[1] < energies[2], energies
-    # amplitude ~ F * v: energy ~ F^2 roughly (weight 0.49 N adds to the spring force)
-    assert energies[2] / energies[0] > 5.0
+    # amplitude ~ F * v_slip (the weight, 0.49 N, adds to the spring force)
+    assert energies[2] / energies[0] > 2.0
+
+
+def test_contacts_present_at_the_start_make_no_onset():
+    # a peg resting on the block at t = 0 (the plant's sampled contact results only appear
+    # after its first step): no strike, only the faint settling of the contact force
+    resting = slide(2.0, v=0.0)
+    resting["z0"] -= 3e-5
+    sim, _, mic = build_scene([resting], config=quiet())
+    y_rest = record(sim, mic, 0.1)
+    touching = slide(2.0, v=0.0)
+    touching["z0"] += 1e-4  # just above: the contact starts in the first blocks
+    sim, _, mic = build_scene([touching], config=quiet())
+    y_onset = record(sim, mic, 0.1)
+    assert np.all(y_rest[:N] == 0.0)
+    assert np.abs(y_rest).max() < 0.05 * np.abs(y_onset).max()
 
 
 def test_onset_within_one_block_of_contact():
@@ -229,7 +249,7 @@ def test_deterministic_counts_and_ring_buffer():
     cfg = ContactMicrophoneConfig(noise_floor=1e-4, buffer_duration=0.1, seed=3)
     runs = []
     for _ in range(2):
-        sim, _, mic = build_scene([slide(5.0)], config=cfg)
+        sim, _, mic = build_scene([slide(2.0)], config=cfg)
         ctx = mic.GetMyContextFromRoot(sim.get_context())
         blocks, counts = [], []
         for k in range(25):
@@ -243,12 +263,12 @@ def test_deterministic_counts_and_ring_buffer():
         runs.append(np.concatenate(blocks))
     np.testing.assert_array_equal(runs[0], runs[1])
     # sample count = duration x rate; another seed gives other noise
-    sim, _, mic = build_scene([slide(5.0)], config=ContactMicrophoneConfig(seed=4))
+    sim, _, mic = build_scene([slide(2.0)], config=ContactMicrophoneConfig(seed=4))
     y4 = record(sim, mic, 0.25)
     assert len(y4) == round(0.25 * FS)
     assert not np.array_equal(y4[:1000], runs[0][:1000])
     # the per-context seed parameter overrides the config's
-    sim, _, mic = build_scene([slide(5.0)], config=ContactMicrophoneConfig(noise_floor=1e-4,
+    sim, _, mic = build_scene([slide(2.0)], config=ContactMicrophoneConfig(noise_floor=1e-4,
                                                                            seed=3))
     mic.set_seed(mic.GetMyMutableContextFromRoot(sim.get_mutable_context()), 4)
     assert not np.array_equal(record(sim, mic, 0.25), runs[0][: round(0.25 * FS)])
@@ -282,7 +302,7 @@ def test_external_excitation_resonance_pitch():
         ctx = mic.GetMyMutableContextFromRoot(sim.get_mutable_context())
         src = ExternalExcitation(impulse_rate=2000.0, impulse_mean=2e-6, impulse_spread=0.3,
                                  body_gain=1.0, resonance_frequency=f_res,
-                                 resonance_loss_factor=0.05, resonance_gain=2000.0)
+                                 resonance_loss_factor=0.05, resonance_gain=200.0)
         mic.GetInputPort("external_excitation").FixValue(ctx, src.to_vector())
         y = record(sim, mic, 0.3)
         spec = np.abs(np.fft.rfft(y)) ** 2
@@ -298,7 +318,7 @@ def test_external_excitation_resonance_pitch():
     ctx = mic.GetMyMutableContextFromRoot(sim.get_mutable_context())
     port = mic.GetInputPort("external_excitation")
     src = ExternalExcitation(impulse_rate=2000.0, impulse_mean=2e-6, resonance_frequency=700.0,
-                             resonance_loss_factor=0.05, resonance_gain=2000.0)
+                             resonance_loss_factor=0.05, resonance_gain=200.0)
     port.FixValue(ctx, src.to_vector())
     sim.AdvanceTo(0.15)
     src.resonance_frequency = 1500.0

@@ -17,9 +17,9 @@ Loss factors follow published values (see docs/microphone.md and FACTS.md): stee
 ~0.006, aluminium ~0.014, ceramic ~0.04, wood ~0.1, printed PLA damping ratio 0.5-2 %
 (eta 0.01-0.04), foam/sponge and fabric eta 0.3-1.5 (heavily damped), rubber ~1.
 
-The gains are calibrated (not measured) so that a PLA peg of 50 g pressed onto PLA with a
-force rise of ~10 N peaks at roughly 0.1-0.3 of full scale; soft materials are 20-40 dB
-quieter for the same motion, as real foam and fabric are.
+The gains are relative (the microphone's ``output_gain`` sets the overall level) and chosen,
+not measured: the relative levels of the modes shape each material's timbre; soft materials
+come out 20-30 dB quieter than PLA for the same motion, as real foam and fabric do.
 """
 
 from __future__ import annotations

@@ -4,39 +4,49 @@
 when pouring). Every ``update_period`` (10 ms) a periodic discrete update reads the plant's
 ``contact_results``, ``body_spatial_velocities`` and ``body_poses`` and synthesises the next
 block of ``sample_rate * update_period`` samples (441 at 44.1 kHz). Physics is never stepped at
-audio rate. All state (modal resonator states, per-contact previous forces, the ring buffer,
-counters) is discrete state in the Context.
+audio rate. All state (resonator states, per-contact previous forces, previous body velocities,
+counters, the newest block) is discrete state in the Context; the older blocks of the ring
+buffer are an immutable abstract-state record filed by a periodic unrestricted update.
 
 Timing: the update at ``t_k = k T`` produces block ``k``, the samples at times
 ``t_k + n / sample_rate``, n = 0..N-1, from the contacts seen at ``t_k`` (a zero-order hold of
-the contact state over the block). A contact that starts in ``(t_{k-1}, t_k]`` is first seen at
-``t_k`` and its onset impulse is placed at sample 0 of block ``k``: the sound starts within one
-block (0 to 10 ms) after the contact. After ``AdvanceTo(D)`` (D a multiple of T) exactly
+the contact state over the block). Being a discrete update it runs after the plant's step at
+``t_k`` and sees the contacts of the physics step that starts at ``t_k``; a contact whose
+first step starts in ``(t_{k-1}, t_k]`` is first heard at sample 0 of block ``k``: 0 to one
+block (10 ms) after the contact. After ``AdvanceTo(D)`` (D a multiple of T) exactly
 ``D * sample_rate`` samples exist, covering ``[0, D)``. Between events the ``audio`` output is
 the block ``[t_k, t_k + T)``; a discrete update of another system at ``t_{k+1}`` reads the
 pre-update value, i.e. exactly the samples up to its own time.
 
-Sound model (docs/microphone.md has the derivation):
+Sound model (docs/microphone.md has the derivation and the numbers):
 
 * each material is a bank of modes ``a_k exp(-pi eta_k f_k t) sin(2 pi f_k t)``
   (``mulsa_drake.sensors.materials``) realised as exactly-discretised complex one-pole
   resonators ``z[n] = p z[n-1] + u[n]``, ``p = exp((-pi eta f + i 2 pi f) / fs)``,
   ``y = sum Im(z)``: the sampled impulse response is exact and the state carries across
   blocks, so block edges never click;
-* impacts: a new contact or a rise ``dF`` of its normal force is an impulse
-  ``J = max(dF * tau, m_eff * dv_n)`` (``tau`` the struck material's contact time, ``m_eff``
-  the reduced mass of the two bodies, ``dv_n`` the normal approach speed lost since the last
-  block, only for new contacts), low-passed per mode by the contact-pulse spectrum; a force
-  drop (release) gives ``-release_gain * |dF| * tau``;
+* contact onset (a geometry pair not in contact at the previous update): a collision impulse
+  ``J = m_eff * dv_n`` (reduced mass of the two bodies times the normal approach speed lost
+  since the previous update) plus a load step of the normal force ``F_n``, both at sample 0;
+  a step ``dF`` excites mode k like an impulse ``dF / (2 pi f_k)`` (the ringing part of a
+  step response; the piezo is AC coupled); both are low-passed per mode by the spectrum
+  envelope ``1 / (1 + (2 f_k tau)^2)`` of a force pulse lasting the struck material's
+  contact time ``tau``;
+* a rise ``dF`` of an ongoing contact's normal force (above ``force_change_threshold``) is a
+  step ``dF`` at a random sample of the block; a drop, or a contact that ends, a step of
+  ``-release_gain * |dF|``;
 * scraping: white force noise of std ``roughness * F_n * v_slip`` (slip speed = tangential
-  relative velocity of the two bodies at the contact centroid), through the same modes;
-* the struck material is the softer one of the pair (longer ``contact_time_s``);
+  relative velocity of the two bodies at the contact centroid), ramped linearly across the
+  block from its previous value, through the same modes;
+* the struck material is the softer one of the pair (longer ``contact_time_s``, then higher
+  loss factor): a peg on sponge sounds like sponge;
 * contacts involving the microphone's body (or bodies welded to it, not through the world) are
   heard at full strength, others at ``other_contact_gain_db`` (optionally through a chain of
   touching bodies, ``transmission_hops``);
 * an optional ``external_excitation`` input lets other sound sources (pouring beads) inject a
   random impulse train and a tunable extra resonator (an air column) per block;
-* a white noise floor (0 turns it off: free motion is then exactly zero), output gain, clip.
+* first-order AC coupling (``highpass_hz``), output gain, a white noise floor (0 turns it off:
+  free motion is then exactly zero) and clipping at full scale.
 """
 
 from __future__ import annotations
@@ -88,7 +98,11 @@ class ContactMicrophoneConfig:
         highpass_hz: corner [Hz] of the first-order AC coupling of the piezo and its preamp
             (>= 0, below the lowest mode; 0 = off): removes the DC drift that sustained loads
             and positive impulse trains (beads) would otherwise leave in the signal.
-        output_gain: overall linear gain (> 0).
+        output_gain: preamp gain (> 0) applied to the modal output (material gains are in
+            relative units). The default 10 puts the packing expert's peg meeting the hard
+            PLA bump (~1-2 N, sliding at a few mm/s) at ~0.05 peak / 0.01 rms of full scale,
+            30-40 dB over the noise floor; a 50 g peg striking PLA at ~1 cm/s clips, as it
+            would with a real interface set up for the task.
         clip_level: hard clip of the output [full scale] (> 0), or None for no clipping.
         max_contacts: contact pairs tracked per block (>= 1); the strongest are kept.
         num_external_sources: number of 8-value groups on ``external_excitation`` (>= 0);
@@ -110,7 +124,7 @@ class ContactMicrophoneConfig:
     release_gain: float = 0.25
     force_change_threshold: float = 1e-3
     highpass_hz: float = 20.0
-    output_gain: float = 1.0
+    output_gain: float = 10.0
     clip_level: float | None = 1.0
     max_contacts: int = 32
     num_external_sources: int = 1
@@ -485,7 +499,8 @@ class ContactMicrophone(LeafSystem):
     ``history`` (AudioHistory: the older blocks of the ring buffer). A periodic discrete
     update (``update_period``, offset 0) synthesises; a periodic unrestricted update at the
     same times files the previous block into the history. Initialization events reset
-    everything and record the contacts present at the start, which then make no onset sound.
+    everything; the contacts present in the first block (t = 0) are adopted as the initial
+    condition and make no onset sound.
     Per-context random seed: numeric parameter 0 (``set_seed``).
 
     Construct with ``AddContactMicrophone`` or directly:
@@ -830,12 +845,11 @@ class ContactMicrophone(LeafSystem):
 
     # ------------------------------------------------------------------ events
     def _initialize(self, context, discrete_state):
-        """Reset the discrete state; remember the contacts present at start (no onset sound)."""
+        """Reset the discrete state (the contacts of the first block are adopted silently)."""
         for i in (self._s_modes, self._s_count, self._s_block):
             discrete_state.get_mutable_vector(i).get_mutable_value()[:] = 0.0
+        discrete_state.get_mutable_vector(self._s_slots).get_mutable_value()[:] = -1.0
         V = self._vel_port.Eval(context)
-        self._write_slots(discrete_state.get_mutable_vector(self._s_slots).get_mutable_value(),
-                          self._evaluate_contacts(context, None, V))
         if self._sound_bodies:
             discrete_state.get_mutable_vector(self._s_vprev).get_mutable_value()[:] = \
                 self._read_velocities(V)
@@ -874,6 +888,11 @@ class ContactMicrophone(LeafSystem):
         vprev = vstate.tolist()
         V = self._vel_port.Eval(context) if self._sound_bodies else None
         rows = self._evaluate_contacts(context, vprev, V)
+        if block == 0:
+            # Contacts present in the first block are the initial condition, not onsets. (With
+            # the plant's sampled output ports, the default, contact results only exist after
+            # its first step, so the initialization event cannot see them.)
+            prev = {k: (r[0], r[1], r[2], r[3]) for k, r in rows.items()}
 
         events: dict[tuple[int, str], list[tuple[int, float]]] = {}
         dense: dict[tuple[int, str], np.ndarray] = {}
