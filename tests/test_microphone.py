@@ -262,6 +262,22 @@ def test_deterministic_counts_and_ring_buffer():
         np.testing.assert_array_equal(ring, np.concatenate(blocks)[-len(ring):])
         runs.append(np.concatenate(blocks))
     np.testing.assert_array_equal(runs[0], runs[1])
+    # irregular stepping (1 ms, not aligned with the blocks or the 5-block filing), a wrapped
+    # buffer: every block seen once, and the ring buffer is their concatenation
+    sim, _, mic = build_scene([slide(2.0)], config=cfg)
+    ctx = mic.GetMyContextFromRoot(sim.get_context())
+    blocks, last = [], 0
+    for i in range(1, 371):
+        sim.AdvanceTo(i * 0.001)
+        count = int(mic.GetOutputPort("sample_count").Eval(ctx)[0])
+        if count != last:
+            assert count == last + N
+            blocks.append(mic.GetOutputPort("audio").Eval(ctx).copy())
+            last = count
+    assert len(blocks) == 37
+    np.testing.assert_array_equal(np.concatenate(blocks)[: 25 * N], runs[0])
+    ring = mic.GetOutputPort("audio_buffer").Eval(ctx)
+    np.testing.assert_array_equal(ring, np.concatenate(blocks)[-len(ring):])
     # sample count = duration x rate; another seed gives other noise
     sim, _, mic = build_scene([slide(2.0)], config=ContactMicrophoneConfig(seed=4))
     y4 = record(sim, mic, 0.25)

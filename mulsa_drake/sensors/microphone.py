@@ -94,7 +94,12 @@ class ContactMicrophoneConfig:
             "only the attached object" rule).
         transmission_gain_db: gain [dB] per hop of a contact chain (<= 0).
         release_gain: impulse of a force drop relative to a rise of the same size (>= 0).
-        force_change_threshold: normal-force changes below this [N] are solver noise (>= 0).
+        slip_threshold: slip speeds up to this [m/s] count as sticking (>= 0): scraping uses
+            max(0, v_slip - slip_threshold). It mutes the creep of regularised friction
+            (Drake's stiction tolerance, 1e-4 m/s by default), e.g. of a peg held in the
+            gripper, which would otherwise hiss at the noise-floor level.
+        force_change_threshold: changes of a contact's normal force, times its gain, below this
+            [N] are solver noise and make no sound (>= 0).
         highpass_hz: corner [Hz] of the first-order AC coupling of the piezo and its preamp
             (>= 0, below the lowest mode; 0 = off): removes the DC drift that sustained loads
             and positive impulse trains (beads) would otherwise leave in the signal.
@@ -122,6 +127,7 @@ class ContactMicrophoneConfig:
     transmission_hops: int = 0
     transmission_gain_db: float = -6.0
     release_gain: float = 0.25
+    slip_threshold: float = 5e-4
     force_change_threshold: float = 1e-3
     highpass_hz: float = 20.0
     output_gain: float = 10.0
@@ -161,7 +167,8 @@ class ContactMicrophoneConfig:
                 bad(name, "a finite number <= 0 [dB]")
         if not (isinstance(self.transmission_hops, int) and self.transmission_hops >= 0):
             bad("transmission_hops", "an integer >= 0")
-        for name in ("release_gain", "force_change_threshold", "highpass_hz"):
+        for name in ("release_gain", "slip_threshold", "force_change_threshold",
+                     "highpass_hz"):
             if not (finite(getattr(self, name)) and getattr(self, name) >= 0):
                 bad(name, "a finite number >= 0")
         if self.highpass_hz >= 0.45 * self.sample_rate:
@@ -250,6 +257,9 @@ class ExternalExcitation:
 # ----------------------------------------------------------------------------- random numbers
 
 _M64 = (1 << 64) - 1
+#: resonator states below this (full-scale units before output_gain, i.e. < -180 dB) are
+#: set to exactly zero, so a rung-out bank returns to exact silence and costs nothing
+_FLUSH = 1e-9
 _NOISE_TABLE_LEN = 1 << 17
 
 
@@ -406,7 +416,7 @@ class ModalBank:
             for n0, value in evs:
                 y[n0:] += value * h[: N - n0]
                 z[s] += (w * value) * Qs[:, n0]
-        if z.size and np.max(np.abs(z)) < 1e-12:  # rung out: exact silence from here on
+        if z.size and np.max(np.abs(z)) < _FLUSH:  # rung out: exact silence from here on
             z[:] = 0.0
         return y, z
 
@@ -415,34 +425,41 @@ class ModalBank:
 
 _SLOT_FIELDS = 6  # key_lo, key_hi, F_prev [N], scrape amplitude [N], material index, gain
 _EXT = len(EXTERNAL_EXCITATION_FIELDS)
-_MIN_SCRAPE = 1e-7  # scrape amplitude [N] below which scraping is skipped
+#: scraping force-noise amplitude [N] (gain applied) below which scraping is skipped: with
+#: the default gains its sound would be < -120 dB re full scale
+_MIN_SCRAPE = 1e-5
 
 
 class AudioHistory:
-    """Immutable record of the last blocks (abstract state of the microphone).
+    """Immutable record of the older blocks (abstract state of the microphone).
 
-    ``blocks`` is a tuple of read-only (N,) arrays, oldest first. Being immutable it is shared,
-    not copied, when Drake clones the state (``__deepcopy__`` returns self): filing a block
-    costs O(1) instead of copying a 4 s discrete-state ring buffer (~0.1 ms) twice per update.
+    ``blocks`` is a tuple of read-only (N,) arrays, oldest first; ``filed`` the number of
+    blocks filed so far. Being immutable it is shared, not copied, when Drake clones the state
+    (``__deepcopy__`` returns self): filing costs O(blocks filed) instead of copying a 4 s
+    discrete-state ring buffer (~0.1 ms) twice per update.
     """
 
-    __slots__ = ("blocks",)
+    __slots__ = ("blocks", "filed")
 
-    def __init__(self, blocks: tuple):
+    def __init__(self, blocks: tuple, filed: int = 0):
         self.blocks = blocks
+        self.filed = filed
 
     @staticmethod
     def empty(num_blocks: int, block_size: int) -> AudioHistory:
         zero = np.zeros(block_size)
         zero.setflags(write=False)
-        return AudioHistory((zero,) * num_blocks)
+        return AudioHistory((zero,) * num_blocks, 0)
 
-    def appended(self, block: np.ndarray) -> AudioHistory:
-        if not self.blocks:
-            return self
-        block = np.array(block, dtype=float)
-        block.setflags(write=False)
-        return AudioHistory(self.blocks[1:] + (block,))
+    def appended(self, new_blocks: Sequence[np.ndarray]) -> AudioHistory:
+        frozen = []
+        for b in new_blocks:
+            b = np.array(b, dtype=float)
+            b.setflags(write=False)
+            frozen.append(b)
+        keep = len(self.blocks)
+        return AudioHistory((self.blocks + tuple(frozen))[len(frozen):][:keep] if keep else (),
+                            self.filed + len(frozen))
 
     def __deepcopy__(self, memo):
         return self
@@ -495,10 +512,10 @@ class ContactMicrophone(LeafSystem):
     State (Context): discrete groups ``modes`` (resonator, external-resonator and high-pass
     states), ``contacts`` (per tracked contact: geometry pair, previous normal force, previous
     scrape amplitude, material, gain), ``velocities`` (V_WB of bodies with geometry at the last
-    update), ``count`` (blocks synthesised), ``block`` (the newest block); abstract
-    ``history`` (AudioHistory: the older blocks of the ring buffer). A periodic discrete
-    update (``update_period``, offset 0) synthesises; a periodic unrestricted update at the
-    same times files the previous block into the history. Initialization events reset
+    update), ``count`` (blocks synthesised), ``recent`` (a ring of the last 10 blocks);
+    abstract ``history`` (AudioHistory: the older blocks). A periodic discrete update
+    (``update_period``, offset 0) synthesises into ``recent``; a periodic unrestricted update
+    every 5 blocks files the blocks not yet filed into the history. Initialization events reset
     everything; the contacts present in the first block (t = 0) are adopted as the initial
     condition and make no onset sound.
     Per-context random seed: numeric parameter 0 (``set_seed``).
@@ -530,6 +547,11 @@ class ContactMicrophone(LeafSystem):
         self._N = N = config.block_size
         self._B = config.buffer_size
         self._num_blocks = -(-self._B // N)
+        # Blocks are filed into the history every S updates; the discrete ring holds 2 S, so a
+        # filing event that floating-point rounding puts just after (not before) the update at
+        # the same nominal time loses nothing.
+        self._S = min(5, self._num_blocks)
+        self._R = 2 * self._S
         self._fs = float(config.sample_rate)
 
         # --- bodies: the microphone's weld group, masses, bodies that own geometry
@@ -617,19 +639,20 @@ class ContactMicrophone(LeafSystem):
         self._s_slots = self.DeclareDiscreteState(_SLOT_FIELDS * config.max_contacts)
         self._s_vprev = self.DeclareDiscreteState(6 * len(self._sound_bodies))
         self._s_count = self.DeclareDiscreteState(1)  # blocks synthesised
-        self._s_block = self.DeclareDiscreteState(N)  # the newest block
+        self._s_recent = self.DeclareDiscreteState(self._R * N)  # block k in slot k mod 2S
         self._s_hist = self.DeclareAbstractState(
-            AbstractValue.Make(AudioHistory.empty(self._num_blocks - 1, N)))
+            AbstractValue.Make(AudioHistory.empty(self._num_blocks, N)))
         self._p_seed = self.DeclareNumericParameter(BasicVector([float(config.seed)]))
         # Synthesis is a discrete update: at t_k it runs after unrestricted updates, i.e. after
         # a MultibodyPlant with sampled output ports has stepped, and so hears the contacts of
-        # the physics step that starts at t_k (as it does with unsampled ports). The history
-        # append is an unrestricted update (abstract state), which at t_k runs first and files
-        # the block of t_{k-1}; the outputs join history + newest block.
+        # the physics step that starts at t_k (as it does with unsampled ports). Filing into
+        # the history is an unrestricted update (abstract state) every S blocks; at t_k it runs
+        # first and files blocks k-S..k-1; the outputs join history + recent blocks.
         self.DeclareInitializationDiscreteUpdateEvent(self._initialize)
         self.DeclareInitializationUnrestrictedUpdateEvent(self._reset_history)
         self.DeclarePeriodicDiscreteUpdateEvent(config.update_period, 0.0, self._update)
-        self.DeclarePeriodicUnrestrictedUpdateEvent(config.update_period, 0.0, self._file_block)
+        self.DeclarePeriodicUnrestrictedUpdateEvent(self._S * config.update_period, 0.0,
+                                                    self._file_blocks)
 
         deps = {self.all_state_ticket()}
         self.DeclareVectorOutputPort("audio", N, self._calc_audio, prerequisites_of_calc=deps)
@@ -676,10 +699,17 @@ class ContactMicrophone(LeafSystem):
     def get_sample_count_output_port(self):
         return self.GetOutputPort("sample_count")
 
+    def _recent(self, context, hist) -> list[np.ndarray]:
+        """Blocks synthesised since the last filing, oldest first."""
+        count = int(context.get_discrete_state(self._s_count).GetAtIndex(0))
+        ring = context.get_discrete_state(self._s_recent).value()
+        N, R = self._N, self._R
+        return [ring[(k % R) * N : (k % R + 1) * N] for k in range(hist.filed, count)]
+
     def blocks(self, context) -> tuple:
-        """The ring buffer as a tuple of (N,) blocks, oldest first, newest last (no copy)."""
+        """The ring buffer as a tuple of (N,) blocks, oldest first, newest last."""
         hist = context.get_abstract_state(self._s_hist).get_value()
-        return hist.blocks + (context.get_discrete_state(self._s_block).value(),)
+        return (hist.blocks + tuple(self._recent(context, hist)))[-self._num_blocks :]
 
     # ------------------------------------------------------------------ construction helpers
     @staticmethod
@@ -776,6 +806,7 @@ class ContactMicrophone(LeafSystem):
             return {}
         X = self._pose_port.Eval(context)
         anchored = self._anchored
+        slip_thr = self._config.slip_threshold
         pairs = [(ga[1], gb[1]) for ga, gb, *_ in raw]
         dist = self._distances(pairs)
         hops = self._config.transmission_hops
@@ -811,7 +842,7 @@ class ContactMicrophone(LeafSystem):
             if Fn <= 0.0:
                 continue
             vn = _dot(v_rel, n)
-            slip = math.sqrt(max(0.0, _dot(v_rel, v_rel) - vn * vn))
+            slip = max(0.0, math.sqrt(max(0.0, _dot(v_rel, v_rel) - vn * vn)) - slip_thr)
             dv = 0.0
             if vprev is not None:
                 ia, ib = self._sound_row.get(ba), self._sound_row.get(bb)
@@ -846,7 +877,7 @@ class ContactMicrophone(LeafSystem):
     # ------------------------------------------------------------------ events
     def _initialize(self, context, discrete_state):
         """Reset the discrete state (the contacts of the first block are adopted silently)."""
-        for i in (self._s_modes, self._s_count, self._s_block):
+        for i in (self._s_modes, self._s_count, self._s_recent):
             discrete_state.get_mutable_vector(i).get_mutable_value()[:] = 0.0
         discrete_state.get_mutable_vector(self._s_slots).get_mutable_value()[:] = -1.0
         V = self._vel_port.Eval(context)
@@ -856,14 +887,14 @@ class ContactMicrophone(LeafSystem):
 
     def _reset_history(self, context, state):
         state.get_mutable_abstract_state(self._s_hist).set_value(
-            AudioHistory.empty(self._num_blocks - 1, self._N))
+            AudioHistory.empty(self._num_blocks, self._N))
 
-    def _file_block(self, context, state):
-        """Append the newest block (synthesised at the previous update) to the history."""
-        if self._num_blocks > 1 and context.get_discrete_state(self._s_count).GetAtIndex(0) > 0:
-            hist = context.get_abstract_state(self._s_hist).get_value()
-            state.get_mutable_abstract_state(self._s_hist).set_value(
-                hist.appended(context.get_discrete_state(self._s_block).value()))
+    def _file_blocks(self, context, state):
+        """Move the blocks synthesised since the last filing into the history."""
+        hist = context.get_abstract_state(self._s_hist).get_value()
+        recent = self._recent(context, hist)
+        if recent:
+            state.get_mutable_abstract_state(self._s_hist).set_value(hist.appended(recent))
 
     def _update(self, context, discrete_state):
         cfg = self._config
@@ -919,14 +950,14 @@ class ContactMicrophone(LeafSystem):
                 add_scrape(mat, 0.0, scrape, stream)
             else:
                 dF = Fn - old[0]
-                if abs(dF) > thr and (dF > 0 or release > 0):
+                if gain * abs(dF) > thr and (dF > 0 or release > 0):
                     n0 = _hash(seed, block, stream ^ 0x5A5A5A5A) % N
                     events.setdefault((mat, "step"), []).append(
                         (n0, gain * dF * (1.0 if dF > 0 else release)))
                 add_scrape(mat, old[1] if old[2] == mat else 0.0, scrape, stream)
         for key, (F_old, s_old, mat, gain) in prev.items():  # contacts that ended
             stream = (key[0] << 20) ^ key[1]
-            if release > 0 and F_old > thr:
+            if release > 0 and gain * F_old > thr:
                 n0 = _hash(seed, block, stream ^ 0x5A5A5A5A) % N
                 events.setdefault((mat, "step"), []).append((n0, -release * gain * F_old))
             add_scrape(mat, s_old, 0.0, stream)
@@ -938,23 +969,27 @@ class ContactMicrophone(LeafSystem):
                 ext_y = self._external(ev, modes[2 * K : 2 * K + 2 * self._n_ext], seed, block,
                                        dense)
 
-        z = modes[:K] + 1j * modes[K : 2 * K]
-        y, z = bank.step(z, events, dense, noise)
-        modes[:K] = z.real
-        modes[K : 2 * K] = z.imag
-        if ext_y is not None:
-            y += ext_y
-        if self._hp is not None:
-            y = self._highpass(y, modes[len(modes) - 2 :])
-        if cfg.output_gain != 1.0:
-            y *= cfg.output_gain
+        if events or noise or dense or ext_y is not None or modes.any():
+            z = modes[:K] + 1j * modes[K : 2 * K]
+            y, z = bank.step(z, events, dense, noise)
+            modes[:K] = z.real
+            modes[K : 2 * K] = z.imag
+            if ext_y is not None:
+                y += ext_y
+            if self._hp is not None:
+                y = self._highpass(y, modes[len(modes) - 2 :])
+            if cfg.output_gain != 1.0:
+                y *= cfg.output_gain
+        else:  # silence: nothing excites or rings
+            y = np.zeros(N)
         if cfg.noise_floor > 0:
             off = _hash(seed, block, 0xF1002) % (_NOISE_TABLE_LEN - N)
             y += cfg.noise_floor * self._noise[off : off + N]
         if cfg.clip_level is not None:
             np.clip(y, -cfg.clip_level, cfg.clip_level, out=y)
 
-        discrete_state.get_mutable_vector(self._s_block).get_mutable_value()[:] = y
+        slot = (block % self._R) * N
+        discrete_state.get_mutable_vector(self._s_recent).get_mutable_value()[slot : slot + N] = y
         count[0] = block + 1
         self._write_slots(slots, rows)
         if self._sound_bodies:
@@ -979,7 +1014,7 @@ class ContactMicrophone(LeafSystem):
             y += y_prev
         y *= r_pos
         hp_state[0] = x[-1]
-        hp_state[1] = y[-1] if (x[-1] or abs(y[-1]) >= 1e-12) else 0.0
+        hp_state[1] = y[-1] if (x[-1] or abs(y[-1]) >= _FLUSH) else 0.0
         return y
 
     def _external(self, ev, res_state, seed, block, dense):
@@ -1025,7 +1060,7 @@ class ContactMicrophone(LeafSystem):
                     zr = pw[N] * zr + (pw[N - 1 :: -1][:N] * u).sum()
                 else:
                     zr = pw[N] * zr
-                if abs(zr) < 1e-12:
+                if abs(zr) < _FLUSH:
                     zr = 0.0
                 yr = g_res * yr
                 y = yr if y is None else y + yr
@@ -1038,7 +1073,13 @@ class ContactMicrophone(LeafSystem):
 
     # ------------------------------------------------------------------ outputs
     def _calc_audio(self, context, output):
-        output.SetFromVector(context.get_discrete_state(self._s_block).value())
+        count = int(context.get_discrete_state(self._s_count).GetAtIndex(0))
+        if count == 0:
+            output.SetFromVector(np.zeros(self._N))
+            return
+        slot = ((count - 1) % self._R) * self._N
+        output.SetFromVector(context.get_discrete_state(self._s_recent).value()[
+            slot : slot + self._N])
 
     def _calc_buffer(self, context, output):
         output.SetFromVector(np.concatenate(self.blocks(context))[-self._B :])
