@@ -58,11 +58,11 @@ def _props(E, dissipation, mu=0.5):
 
 
 def build_scene(commands, *, config=None, time_step=0.002, mapping=MAPPING, mic=True,
-                approximation="sap"):
+                approximation="sap", contact_model="hydroelastic_with_fallback"):
     """commands: one dict per peg: x0, y, z0, x_ctrl=(kp, kd, x_des, vx_des), z_ctrl=(...)."""
     builder = DiagramBuilder()
     plant, scene_graph = AddMultibodyPlant(
-        MultibodyPlantConfig(time_step=time_step, contact_model="hydroelastic_with_fallback",
+        MultibodyPlantConfig(time_step=time_step, contact_model=contact_model,
                              discrete_contact_approximation=approximation), builder)
     base_mi = plant.AddModelInstance("base")
     base = plant.AddRigidBody("base", base_mi, SpatialInertia.SolidBoxWithMass(2, .3, .3, .02))
@@ -288,6 +288,21 @@ def test_deterministic_counts_and_ring_buffer():
                                                                            seed=3))
     mic.set_seed(mic.GetMyMutableContextFromRoot(sim.get_mutable_context()), 4)
     assert not np.array_equal(record(sim, mic, 0.25), runs[0][: round(0.25 * FS)])
+
+
+def test_point_contacts_are_heard():
+    audio = {}
+    for x in (HARD_X, SPONGE_X):
+        sim, plant, mic = build_scene([strike(x, 0.002, 0.0003)], config=quiet(),
+                                      contact_model="point")
+        audio[x] = record(sim, mic, 0.4)
+        results = plant.get_contact_results_output_port().Eval(
+            plant.GetMyContextFromRoot(sim.get_context()))
+        assert results.num_point_pair_contacts() >= 1
+        assert results.num_hydroelastic_contacts() == 0
+    assert np.abs(audio[HARD_X]).max() > 1e-3
+    assert np.sum(audio[HARD_X] ** 2) > 10 * np.sum(audio[SPONGE_X] ** 2) > 0
+    assert centroid(audio[HARD_X]) > 2 * centroid(audio[SPONGE_X])
 
 
 def test_contacts_off_the_microphone_body_are_attenuated():

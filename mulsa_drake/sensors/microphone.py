@@ -794,12 +794,13 @@ class ContactMicrophone(LeafSystem):
             frontier = nxt
         return dist
 
-    def _evaluate_contacts(self, context, vprev, V):
+    def _evaluate_contacts(self, context, vprev, V, known=()):
         """{key: (F_n, scrape, material, gain, dv_n, m_eff)} for the current contacts.
 
         key: the sorted pair of stable geometry indices; F_n normal force [N]; scrape the
         scraping force-noise amplitude [N] (gain applied); dv_n the normal approach speed lost
-        since the previous update [m/s] (0 without ``vprev``); m_eff the reduced mass [kg].
+        since the previous update [m/s] (0 without ``vprev`` or for keys in ``known``, the
+        contacts already tracked); m_eff the reduced mass [kg].
         """
         raw = self._contacts(context)
         if not raw:
@@ -843,8 +844,9 @@ class ContactMicrophone(LeafSystem):
                 continue
             vn = _dot(v_rel, n)
             slip = max(0.0, math.sqrt(max(0.0, _dot(v_rel, v_rel) - vn * vn)) - slip_thr)
+            key = (ga[0], gb[0]) if ga[0] < gb[0] else (gb[0], ga[0])
             dv = 0.0
-            if vprev is not None:
+            if vprev is not None and key not in known:  # onsets only
                 ia, ib = self._sound_row.get(ba), self._sound_row.get(bb)
                 pa = vprev[6 * ia : 6 * ia + 6] if ia is not None else _ZERO6
                 pb = vprev[6 * ib : 6 * ib + 6] if ib is not None else _ZERO6
@@ -856,7 +858,6 @@ class ContactMicrophone(LeafSystem):
             mat = self._dominant(ga[2], gb[2], ba in self._group)
             d = min(dist.get(ba, 1 << 30), dist.get(bb, 1 << 30))
             gain = (1.0 if d == 0 else self._hop_gain**d if d <= hops else self._other_gain)
-            key = (ga[0], gb[0]) if ga[0] < gb[0] else (gb[0], ga[0])
             rows[key] = (Fn, gain * self._rough[mat] * Fn * slip, mat, gain, dv, m_eff)
         return rows
 
@@ -918,7 +919,7 @@ class ContactMicrophone(LeafSystem):
                                                       sl[j + 5])
         vprev = vstate.tolist()
         V = self._vel_port.Eval(context) if self._sound_bodies else None
-        rows = self._evaluate_contacts(context, vprev, V)
+        rows = self._evaluate_contacts(context, vprev, V, prev)
         if block == 0:
             # Contacts present in the first block are the initial condition, not onsets. (With
             # the plant's sampled output ports, the default, contact results only exist after
