@@ -257,8 +257,8 @@ class ExternalExcitation:
 # ----------------------------------------------------------------------------- random numbers
 
 _M64 = (1 << 64) - 1
-#: resonator states below this (full-scale units before output_gain, i.e. < -180 dB) are
-#: set to exactly zero, so a rung-out bank returns to exact silence and costs nothing
+#: resonator states below this (full scale before output_gain: -180 dB, -160 dB after the
+#: default gain) are set to exactly zero: a rung-out bank returns to exact silence and is free
 _FLUSH = 1e-9
 _NOISE_TABLE_LEN = 1 << 17
 
