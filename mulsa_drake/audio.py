@@ -42,6 +42,8 @@ from typing import Any
 
 import numpy as np
 
+from mulsa_drake.io import set_default_mode
+
 __all__ = [
     "hz_to_mel",
     "mel_to_hz",
@@ -448,6 +450,7 @@ def write_wav(path, audio, rate: int) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        set_default_mode(tmp)
         with os.fdopen(fd, "wb") as f, wave.open(f, "wb") as w:
             w.setnchannels(pcm.shape[1])
             w.setsampwidth(2)

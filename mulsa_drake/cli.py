@@ -61,6 +61,10 @@ def _add_run_parser(sub) -> None:
                     help="write both GelSight pads' images and pressure heat maps as a 30 fps video")
     pk.add_argument("--tactile-png", type=_out_path, default=None, metavar="OUT.png",
                     help="write a PNG snapshot of the pads at the strongest contact")
+    pk.add_argument("--audio", type=_out_path, default=None, metavar="OUT.wav",
+                    help="write the contact microphone's track (44.1 kHz, 16-bit WAV)")
+    pk.add_argument("--spectrogram", type=_out_path, default=None, metavar="OUT.png",
+                    help="plot the log-mel spectrogram of the episode's sound (time axis in s)")
     pk.add_argument("--json", action="store_true", help="print exactly one JSON object with the outcome")
 
 
@@ -99,6 +103,7 @@ def cmd_run(args) -> int:
     result = run_expert_episode(
         scenario, seed=args.seed, meshcat=args.meshcat, replay=args.replay,
         tactile_video=args.tactile_video, tactile_png=args.tactile_png,
+        audio=args.audio, spectrogram=args.spectrogram,
         log=(lambda m: print(m, file=sys.stderr)) if not args.json else None,
     )
     record = {
@@ -113,7 +118,7 @@ def cmd_run(args) -> int:
     }
     if args.replay:
         record["replay"] = str(args.replay)
-    for key in ("tactile_video", "tactile_png"):
+    for key in ("tactile_video", "tactile_png", "audio", "spectrogram"):
         if getattr(args, key):
             record[key] = str(getattr(args, key))
     if args.json:
@@ -123,7 +128,7 @@ def cmd_run(args) -> int:
         print(f"{args.task} {record['base']} seed {args.seed}: {status} ({result.reason}) "
               f"after {result.sim_time:.1f} s simulated in {result.wall_time:.1f} s "
               f"(real-time factor {result.real_time_factor:.2f})")
-        for what in ("replay", "tactile_video", "tactile_png"):
+        for what in ("replay", "tactile_video", "tactile_png", "audio", "spectrogram"):
             if getattr(args, what):
                 print(f"{what.replace('_', ' ')} written to {getattr(args, what)}")
     return 0

@@ -17,6 +17,7 @@ from pydrake.common.yaml import yaml_dump_typed, yaml_load_typed
 
 from mulsa_drake import geometry as g
 from mulsa_drake.sensors.gelsight_render import GelSightConfig
+from mulsa_drake.sensors.microphone_config import ContactMicrophoneConfig
 
 TASKS = ("packing", "pouring")
 
@@ -128,6 +129,20 @@ class GelSightParams:
 
 
 @dataclass
+class MicrophoneParams:
+    """The contact microphone on the task's object of interest (packing base; receiving cup)."""
+
+    enabled: bool = True
+    sensor: ContactMicrophoneConfig = field(default_factory=ContactMicrophoneConfig)
+
+    def validate(self) -> None:
+        try:
+            self.sensor.validate()
+        except ValueError as e:
+            raise ConfigError(f"microphone.sensor: {e}") from None
+
+
+@dataclass
 class Scenario:
     """Everything needed to build a station and run an episode of a task."""
 
@@ -136,6 +151,7 @@ class Scenario:
     robot: RobotParams = field(default_factory=RobotParams)
     camera: CameraParams = field(default_factory=CameraParams)
     gelsight: GelSightParams = field(default_factory=GelSightParams)
+    microphone: MicrophoneParams = field(default_factory=MicrophoneParams)
     packing: PackingParams = field(default_factory=PackingParams)
     policy_rate_hz: float = 10.0
 
@@ -146,6 +162,7 @@ class Scenario:
         self.robot.validate()
         self.camera.validate()
         self.gelsight.validate()
+        self.microphone.validate()
         self.packing.validate()
         _check_positive("policy_rate_hz", self.policy_rate_hz)
         return self

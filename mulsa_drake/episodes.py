@@ -41,6 +41,7 @@ def start_meshcat():
 def run_expert_episode(
     scenario: Scenario, *, seed: int, meshcat: bool = False, replay: str | Path | None = None,
     tactile_video: str | Path | None = None, tactile_png: str | Path | None = None,
+    audio: str | Path | None = None, spectrogram: str | Path | None = None,
     log: Callable[[str], None] | None = None,
 ) -> Outcome:
     """One scripted-expert episode; optionally live in Meshcat, saved as an HTML
@@ -59,9 +60,25 @@ def run_expert_episode(
 
         tactile = TactileRecorder(station, video=tactile_video, png=tactile_png)
         observers.append((tactile.rate_hz, tactile))
+    sound = None
+    if audio or spectrogram:
+        from mulsa_drake.media import AudioRecorder
+
+        sound = AudioRecorder(station)
+        observers.append((sound.rate_hz, sound))
     outcome = loop.run(seed, record_meshcat=mc is not None, observers=observers)
+    files = []
     if replay is not None:
-        write_text_atomic(replay, mc.StaticHtml())
+        files.append(write_text_atomic(replay, mc.StaticHtml()))
     if tactile is not None:
-        outcome.info["files"] = [str(p) for p in tactile.finish()]
+        files.extend(tactile.finish())
+    if sound is not None and audio:
+        files.append(sound.write_wav(audio))
+    if sound is not None and spectrogram:
+        files.append(sound.write_spectrogram(spectrogram, title=f"{scenario.task} {_condition(scenario)} seed {seed}"))
+    outcome.info["files"] = [str(p) for p in files]
     return outcome
+
+
+def _condition(scenario: Scenario) -> str:
+    return scenario.packing.base if scenario.task == "packing" else scenario.task

@@ -108,3 +108,78 @@ class TactileRecorder:
             os.replace(tmp, self.png)
             written.append(self.png)
         return written
+
+
+class AudioRecorder:
+    """Collects the microphone's blocks during an episode (an EpisodeLoop observer at
+    the microphone's block rate) into one continuous waveform.
+
+    Every sample is taken exactly once: the recorder reads the samples that are new
+    since its last call (``sample_count``) from the end of ``audio_buffer``.
+    """
+
+    def __init__(self, station):
+        if "microphone" not in station.systems:
+            raise ValueError("audio recording needs the contact microphone (scenario.microphone.enabled)")
+        self.station = station
+        cfg = station.scenario.microphone.sensor
+        self.sample_rate = int(round(cfg.sample_rate))
+        self.rate_hz = 1.0 / cfg.update_period
+        self._blocks: list[np.ndarray] = []
+        self._count = 0
+
+    def __call__(self, root_context) -> None:
+        sctx = self.station.diagram.GetMyContextFromRoot(root_context)
+        count = int(self.station.diagram.GetOutputPort("microphone.sample_count").Eval(sctx)[0])
+        new = count - self._count
+        if new <= 0:
+            return
+        block = self.station.diagram.GetOutputPort("microphone.audio").Eval(sctx)
+        if new != len(block):  # more than one block since the last call: take them from the ring
+            block = self.station.diagram.GetOutputPort("microphone.audio_buffer").Eval(sctx)
+            if new > len(block):
+                raise RuntimeError(f"audio recorder fell behind: {new} new samples, buffer of {len(block)}")
+        self._blocks.append(np.array(block[len(block) - new:], dtype=np.float32))
+        self._count = count
+
+    @property
+    def waveform(self) -> np.ndarray:
+        return np.concatenate(self._blocks) if self._blocks else np.zeros(0, np.float32)
+
+    def write_wav(self, path) -> Path:
+        from mulsa_drake.audio import write_wav
+
+        return write_wav(path, self.waveform, self.sample_rate)
+
+    def write_spectrogram(self, path, title: str = "") -> Path:
+        return plot_log_mel(self.waveform, self.sample_rate, path, title=title)
+
+
+def plot_log_mel(waveform: np.ndarray, sample_rate: int, path, title: str = "") -> Path:
+    """Plots the model's log-mel front end (16 kHz, 64 mels) over a recording (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from mulsa_drake.audio import log_mel_spectrogram, mel_frequencies, resample
+
+    x16 = resample(np.asarray(waveform, np.float64), sample_rate, 16000)
+    S = np.asarray(log_mel_spectrogram(x16, 16000))
+    duration = len(waveform) / sample_rate
+    fig, ax = plt.subplots(figsize=(10, 3.2), dpi=110)
+    mels = mel_frequencies(64, 0.0, 8000.0)
+    im = ax.imshow(S, origin="lower", aspect="auto", cmap="magma", extent=[0, duration, 0, 64])
+    ticks = [0, 16, 32, 48, 63]
+    ax.set_yticks(ticks, [f"{mels[i] / 1000:.1f}" for i in ticks])
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("mel band centre (kHz)")
+    ax.set_title(title or "contact microphone, log-mel (64 mels, 25 ms Hann, 10 ms hop)")
+    fig.colorbar(im, ax=ax, label="log power")
+    fig.tight_layout()
+    path = Path(path)
+    tmp = path.with_name(f".{path.stem}.tmp.png")
+    fig.savefig(tmp)
+    plt.close(fig)
+    os.replace(tmp, path)
+    return path

@@ -31,6 +31,9 @@ outputs
   ``gelsight_right.marker_displacement``
   ``gelsight_left.contact_wrench`` (6,) [torque; force] on the pad in its sensing frame
   ``gelsight_right.contact_wrench``
+  ``microphone.audio``             (441,) the newest 10 ms block of the contact microphone (44.1 kHz)
+  ``microphone.audio_buffer``      (176400,) the last 4 s, oldest first (see mulsa_drake.sensors.microphone)
+  ``microphone.sample_count``      (1,) samples synthesised so far
   ``object.force_W``               (3,) N, contact force of the scene on the held object
                                    (what the grasp feels beyond the object's weight; privileged)
   ``plant.contact_results``        ContactResults (privileged, for analysis and sensors)
@@ -76,7 +79,9 @@ from mulsa_drake.paths import add_model_packages, model_url
 from mulsa_drake.sensors.camera import add_rgb_camera
 from mulsa_drake.sensors.gelsight import AddGelSightSensor
 from mulsa_drake.sensors.gelsight_render import config_replace
+from mulsa_drake.sensors.microphone import AddContactMicrophone
 
+MICROPHONE_PORTS = ("audio", "audio_buffer", "sample_count")
 GELSIGHT_PORTS = ("tactile_image", "pressure_map", "marker_displacement", "contact_wrench")
 
 
@@ -121,6 +126,12 @@ class Station:
         d = self.diagram
         return ([d.get_input_port(i).get_name() for i in range(d.num_input_ports())],
                 [d.get_output_port(i).get_name() for i in range(d.num_output_ports())])
+
+    def set_episode_seed(self, root_context, seed: int) -> None:
+        """Seeds the stochastic sensors (microphone noise and scraping) for one episode."""
+        if "microphone" in self.systems:
+            mic = self.systems["microphone"]
+            mic.set_seed(mic.GetMyMutableContextFromRoot(root_context), seed)
 
     def tcp_frame(self):
         return self.plant.GetFrameByName("panda_hand_tcp", self.hand)
@@ -255,6 +266,16 @@ def build_station(scenario: Scenario, *, meshcat: Meshcat | None = None) -> Stat
             systems[f"gelsight_{side}"] = sensor
             for port in GELSIGHT_PORTS:
                 builder.ExportOutput(sensor.GetOutputPort(port), f"gelsight_{side}.{port}")
+
+    if scenario.microphone.enabled:
+        mic = AddContactMicrophone(
+            builder, plant, scene.microphone_body.name(), model_instance=scene.microphone_body.model_instance(),
+            config=scenario.microphone.sensor, material_lookup=scene.materials, scene_graph=scene_graph,
+            name="microphone",
+        )
+        systems["microphone"] = mic
+        for port in MICROPHONE_PORTS:
+            builder.ExportOutput(mic.GetOutputPort(port), f"microphone.{port}")
 
     task.add_task_systems(builder, plant, scene_graph, scene, scenario, systems)
 

@@ -24,7 +24,7 @@ def _loop(scenario, policy_factory):
     return EpisodeLoop(st, policy_factory(st), packing.PackingTask(scenario))
 
 
-@pytest.mark.parametrize("base", ["hard_slanted", "soft_slanted", "back_flat", "left_flat"])
+@pytest.mark.parametrize("base", ["hard_slanted", "soft_slanted", "back_flat", "left_flat", "real_objects"])
 def test_expert_succeeds_on_every_seed(base, packing_scenario_factory):
     loop = _loop(packing_scenario_factory(base), packing.make_expert)
     outcomes = [loop.run(seed) for seed in SEEDS]
@@ -58,12 +58,31 @@ def test_responses_exclude_each_other_on_the_slanted_pair(packing_scenario_facto
 
 @pytest.mark.parametrize("base, should_pass", [
     ("hard_slanted", False), ("back_flat", False), ("left_flat", False), ("soft_slanted", True),
+    ("real_objects", False),
 ])
 def test_blind_straight_down_policy(base, should_pass, packing_scenario_factory):
     loop = _loop(packing_scenario_factory(base),
                  lambda st: packing.ScriptedPackingPolicy(st.scene, response="push", react=False))
     outcome = loop.run(SEEDS[1])
     assert outcome.success == should_pass, outcome
+
+
+def test_real_objects_expert_avoids_the_hard_and_squeezes_the_soft(packing_scenario_factory):
+    """In the crowded box the glass meets the hard plastic plate first (back off, move
+    away) and then squeezes the soft stuffed toy: the load it feels at the end is the toy's."""
+    loop = _loop(packing_scenario_factory("real_objects"), packing.make_expert)
+    touched = []
+
+    def tick(ctx):
+        m = loop.task.measure(loop.station, ctx)
+        touched.append((ctx.get_time(), m["force"], m["depth"]))
+
+    out = loop.run(SEEDS[2], on_tick=tick)
+    assert out.success
+    mem = loop.policy.GetMyContextFromRoot(loop.context).get_abstract_state(0).get_value()
+    assert mem["avoided"] == ("plastic_plate",)
+    assert out.info["tip_offset_xy"][1] < -0.015  # moved to the -y side, away from the plate
+    assert max(f for _, f, _ in touched) < loop.task.params.force_limit
 
 
 def test_run_packing_json_contract():

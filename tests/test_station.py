@@ -17,7 +17,8 @@ EXPECTED_OUTPUTS = [
     "camera.rgb_image", "object.force_W", "plant.contact_results", "plant.body_poses",
     "plant.state", "scene_graph.query_object",
 ] + [f"gelsight_{side}.{p}" for side in ("left", "right")
-     for p in ("tactile_image", "pressure_map", "marker_displacement", "contact_wrench")]
+     for p in ("tactile_image", "pressure_map", "marker_displacement", "contact_wrench")] + [
+    "microphone.audio", "microphone.audio_buffer", "microphone.sample_count"]
 
 
 def test_exported_ports(packing_scenario_factory):

@@ -156,6 +156,7 @@ class EpisodeLoop:
         self.context.SetTime(0.0)
         self.diagram.SetDefaultContext(self.context)
         start = self.task.reset(self.station, self.context, seed)
+        self.station.set_episode_seed(self.context, seed)
         if hasattr(self.policy, "reset"):
             self.policy.reset(self.policy.GetMyMutableContextFromRoot(self.context), seed)
         vis = self.station.visualizer
@@ -169,6 +170,9 @@ class EpisodeLoop:
         wall0 = time.perf_counter()
         outcome = None
         t = Fraction(0)
+        if schedules:
+            with native_stdout_silenced():
+                self.simulator.AdvancePendingEvents()  # the samples taken at t = 0
         for _, cb in schedules:
             cb(self.context)
         while outcome is None:

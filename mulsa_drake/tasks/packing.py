@@ -42,6 +42,7 @@ from pydrake.systems.framework import LeafSystem
 from mulsa_drake import geometry as g
 from mulsa_drake.control.arm import solve_tcp_ik
 from mulsa_drake.control.cartesian import ActionSpace
+from mulsa_drake.modelgen import scene_materials
 from mulsa_drake.paths import model_url
 from mulsa_drake.tasks.common import HeldObjectLoad, Outcome
 
@@ -66,6 +67,12 @@ class PackingScene:
     object_half_length: float
     insertion_depth: float
     opening_half_xy: tuple[float, float]  # half sizes of the opening the object must enter
+    materials: dict  # "<model>::<geometry>" -> acoustic material (models/materials.yaml)
+
+    @property
+    def microphone_body(self):
+        """The contact microphone is glued to the base, as in the paper."""
+        return self.base_body
 
 
 def add_scene(plant, parser, scenario) -> PackingScene:
@@ -92,6 +99,7 @@ def add_scene(plant, parser, scenario) -> PackingScene:
         object_instance=obj_instance, object_body=obj_body, X_WB=X_WB, X_TO=X_TO,
         held_object_mass=mass, object_radius=radius, object_half_length=length / 2,
         insertion_depth=depth, opening_half_xy=tuple(opening),
+        materials=scene_materials(base, name),
     )
 
 
