@@ -1,0 +1,246 @@
+"""Policies (mulsa_drake.learning.models): shapes, parameter counts, attention, ablations."""
+
+import numpy as np
+import pytest
+import torch
+
+from mulsa_drake.learning.dataset import SharedFrames, WindowDataset
+from mulsa_drake.learning.models import (
+    ModelConfig,
+    aggregate_attention_per_modality,
+    build_model,
+    class_weights_from_counts,
+    count_parameters,
+    policy_loss,
+)
+from mulsa_drake.learning.testing import tiny_episodes, tiny_model_config, tiny_window
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """Tiny tensors: one thread is as fast and robust to other processes on the cores."""
+    prev = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(prev)
+
+RESNET18_NO_FC = 11_689_512 - (512 * 1000 + 1000)  # torchvision resnet18 minus its fc
+CHANNELS = {"v": 3, "a": 1, "t": 6}
+
+
+def expected_params(cfg: ModelConfig) -> int:
+    """Independent parameter count from the architecture description."""
+    D, N, M = cfg.feature_dim, cfg.n_obs, len(cfg.modalities)
+    total = 0
+    for m in cfg.modalities:
+        c = CHANNELS[m] + (2 if cfg.coord_conv and m != "a" else 0)
+        total += RESNET18_NO_FC - 64 * 3 * 49 + 64 * c * 49 + 512 * D + D
+    if cfg.method == "mulsa":
+        E = D * (N if cfg.token_mode == "per_modality" else 1)
+        T = M if cfg.token_mode == "per_modality" else M * N
+        total += M * E + (N * E if cfg.token_mode == "per_frame" else 0)
+        total += 4 * E * E + 4 * E + 2 * E
+        fused = T * E
+    elif cfg.method == "direct_concat":
+        fused = M * N * D
+    else:
+        H = cfg.lstm_hidden
+        total += 4 * H * (M * D + H) + 8 * H
+        fused = H
+    out = 3**cfg.action_dims if cfg.head == "joint" else 3 * cfg.action_dims
+    d = fused
+    for h in cfg.mlp_hidden:
+        total += d * h + h
+        d = h
+    total += d * out + out
+    if cfg.aux_pose_head:
+        total += fused * 256 + 256 + 256 * 6 + 6
+    return total
+
+
+def random_inputs(cfg: ModelConfig, b: int = 2, mods=None, grad=False):
+    g = torch.Generator().manual_seed(0)
+    return {m: torch.rand(b, *cfg.input_shape(m), generator=g).requires_grad_(grad)
+            for m in (mods or cfg.modalities)}
+
+
+@pytest.mark.parametrize("method", ["mulsa", "direct_concat", "du_lstm"])
+@pytest.mark.parametrize("mods", ["v", "va", "vt", "at", "vat"])
+def test_shapes_and_parameter_counts(method, mods):
+    torch.manual_seed(0)
+    cfg = tiny_model_config(method, mods)
+    model = build_model(cfg).eval()
+    assert count_parameters(model) == expected_params(cfg)
+    with torch.no_grad():
+        out = model(random_inputs(cfg, 3))
+    assert out.logits.shape == (3, 27)
+    assert out.action().shape == (3, 3)
+    if method == "mulsa":
+        T = 6 * len(mods)
+        assert out.attention.shape == (3, cfg.num_heads, T, T)
+    else:
+        assert out.attention is None
+
+
+@pytest.mark.parametrize("kw", [
+    dict(method="mulsa"), dict(method="direct_concat"), dict(method="du_lstm"),
+    dict(method="mulsa", token_mode="per_modality", aux_pose_head=True, coord_conv=True),
+])
+def test_paper_size_parameter_counts(kw):
+    cfg = ModelConfig(**kw)
+    model = build_model(cfg)
+    assert count_parameters(model) == expected_params(cfg)
+    if kw == dict(method="mulsa"):
+        assert cfg.feature_dim == 256 and cfg.num_heads == 8 and cfg.mlp_hidden == (1024, 1024)
+
+
+def test_pouring_per_dim_head_per_modality_tokens_and_pose():
+    cfg = tiny_model_config("mulsa", "vat", task="pouring", head="per_dim",
+                            token_mode="per_modality", aux_pose_head=True,
+                            attention_average_heads=True)
+    model = build_model(cfg).eval()
+    assert count_parameters(model) == expected_params(cfg)
+    out = model(random_inputs(cfg, 4))
+    assert out.logits.shape == (4, 2, 3)
+    assert out.attention.shape == (4, 3, 3)
+    assert out.pose.shape == (4, 6)
+    labels = torch.tensor([0, 4, 8, 3])
+    actions = torch.tensor([[-1, -1], [0, 0], [1, 1], [0, -1]])
+    loss, correct = policy_loss(out, labels, actions, pose=torch.zeros(4, 6))
+    assert loss.ndim == 0 and 0 <= int(correct) <= 4
+    with pytest.raises(ValueError, match="pose"):
+        policy_loss(out, labels, actions)
+    scores = aggregate_attention_per_modality(out.attention, "vat", 1)
+    assert torch.allclose(scores.sum(-1), torch.ones(4), atol=1e-5)
+
+
+def test_attention_weights_are_distributions_and_aggregate():
+    cfg = tiny_model_config("mulsa", "vat")
+    model = build_model(cfg).eval()
+    with torch.no_grad():
+        out = model(random_inputs(cfg, 2))
+    a = out.attention
+    assert torch.all(a >= 0)
+    assert torch.allclose(a.sum(-1), torch.ones_like(a.sum(-1)), atol=1e-5)
+    scores = aggregate_attention_per_modality(a, "vat", 6)
+    assert scores.shape == (2, 3)
+    assert torch.allclose(scores.sum(-1), torch.ones(2), atol=1e-5)
+    # hand check: averaged over heads and queries, then summed over each modality's keys
+    ref = a.mean(1).mean(1).view(2, 3, 6).sum(-1)
+    assert torch.allclose(scores, ref)
+    with pytest.raises(ValueError, match="does not match"):
+        aggregate_attention_per_modality(a, "va", 6)
+
+
+@pytest.mark.parametrize("method", ["mulsa", "direct_concat", "du_lstm"])
+def test_ablated_modalities_are_never_read(method):
+    cfg = tiny_model_config(method, "va")
+    model = build_model(cfg).train()
+    assert set(model.encoders) == {"v", "a"}
+    full = tiny_model_config(method, "vat")
+    x = random_inputs(full, 2, grad=True)
+    out = model(x)
+    out.logits.sum().backward()
+    assert x["t"].grad is None or torch.all(x["t"].grad == 0)
+    assert x["v"].grad is not None and x["v"].grad.abs().sum() > 0
+    # absent modalities may be missing altogether
+    model.eval()
+    with torch.no_grad():
+        y1 = model({m: x[m].detach() for m in "va"}).logits
+        y2 = model({m: x[m].detach() for m in "vat"}).logits
+    assert torch.equal(y1, y2)
+    with pytest.raises(ValueError, match="lacks modality 'a'"):
+        model({"v": x["v"].detach()})
+
+
+def test_input_shape_is_checked():
+    cfg = tiny_model_config("mulsa", "v")
+    model = build_model(cfg).eval()
+    with pytest.raises(ValueError, match="vision"):
+        model({"v": torch.rand(1, 6, 3, 20, 20)})
+
+
+@pytest.fixture(scope="module")
+def small_dataset():
+    return WindowDataset(tiny_episodes(n=2, duration_s=4.0), tiny_window(), "vat")
+
+
+@pytest.mark.parametrize("method", ["mulsa", "du_lstm"])
+def test_frame_shared_equals_naive_encoding(small_dataset, method):
+    torch.manual_seed(0)
+    cfg = tiny_model_config(method, "vat")
+    model_a = build_model(cfg)
+    model_a.set_normalization(small_dataset.normalization_stats())
+    init = {k: v.clone() for k, v in model_a.state_dict().items()}
+    model_b = build_model(cfg)
+    model_b.load_state_dict(init)
+    idx = list(range(0, 30))  # consecutive ticks share frames
+    b = small_dataset.collate(idx, np.random.default_rng(0))
+    assert b.num_unique_frames()["v"] < len(idx) * 6
+    # training mode: BatchNorm batch statistics must match too
+    model_a.train()
+    model_b.train()
+    torch.testing.assert_close(model_a(b.inputs).logits, model_b(b.dense()).logits,
+                               rtol=1e-4, atol=1e-5)
+    if method != "mulsa":
+        return
+    # gradients and running statistics: compare in float64 (float32 differs only by rounding)
+    model_a.load_state_dict(init)
+    model_b.load_state_dict(init)
+    model_a.double()
+    model_b.double()
+    b = small_dataset.collate(list(range(0, 30, 5)), np.random.default_rng(1))  # 6 windows
+    shared = {m: SharedFrames(s.frames.double(), s.index) for m, s in b.inputs.items()}
+    out_s = model_a(shared)
+    out_d = model_b({m: s.dense() for m, s in shared.items()})
+    torch.testing.assert_close(out_s.logits, out_d.logits, rtol=1e-9, atol=1e-10)
+    out_s.logits.square().sum().backward()
+    out_d.logits.square().sum().backward()
+    for (n, pa), (_, pb) in zip(model_a.named_parameters(), model_b.named_parameters(),
+                                strict=True):
+        torch.testing.assert_close(pa.grad, pb.grad, rtol=1e-7, atol=1e-9, msg=n)
+    for (n, ba), (_, bb) in zip(model_a.named_buffers(), model_b.named_buffers(), strict=True):
+        torch.testing.assert_close(ba, bb, rtol=1e-9, atol=1e-12, msg=n)
+    model_a.eval()
+    model_b.eval()
+    with torch.no_grad():
+        dense = {m: s.dense() for m, s in shared.items()}
+        torch.testing.assert_close(model_a(shared).logits, model_b(dense).logits,
+                                   rtol=1e-9, atol=1e-10)
+
+
+def test_class_weights_inverse_frequency():
+    counts = np.zeros(27, int)
+    counts[[0, 13, 26]] = [10, 30, 60]
+    w = class_weights_from_counts(counts)
+    assert w[1] == 0 and torch.isclose((w[[0, 13, 26]] * torch.tensor([10., 30., 60.])).sum(),
+                                       torch.tensor(100.0))
+    assert torch.isclose(w[0] / w[26], torch.tensor(6.0))
+    wd = class_weights_from_counts(counts, "per_dim", 3)
+    assert wd.shape == (3, 3)
+
+
+def test_mulsa_overfits_tiny_dataset():
+    """> 95 % train accuracy (train-mode BatchNorm, no augmentation) within 30 steps."""
+    torch.manual_seed(0)
+    ds = WindowDataset(tiny_episodes(n=1, duration_s=3.0), tiny_window(), "vat")
+    cfg = tiny_model_config("mulsa", "vat")
+    model = build_model(cfg)
+    model.set_normalization(ds.normalization_stats())
+    opt = torch.optim.AdamW(model.parameters(), lr=2e-3)
+    model.train()
+    step, epoch = 0, 0
+    while step < 30:
+        for b in ds.iter_batches(16, shuffle=True, seed=0, epoch=epoch, augment=True):
+            loss, _ = policy_loss(model(b.inputs), b.labels, b.actions)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            step += 1
+        epoch += 1
+    correct = total = 0
+    with torch.no_grad():
+        for b in ds.iter_batches(16, shuffle=True, seed=0, epoch=epoch, augment=False):
+            correct += int((model(b.inputs).class_index() == b.labels).sum())
+            total += b.size
+    assert correct / total > 0.95, correct / total

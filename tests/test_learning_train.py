@@ -1,0 +1,132 @@
+"""Training loop (mulsa_drake.learning.train): outputs, resume, validation of arguments."""
+
+import csv
+import dataclasses
+
+import pytest
+import torch
+
+from mulsa_drake.learning.checkpoint import load_checkpoint, read_meta
+from mulsa_drake.learning.episode import synthetic_episode
+from mulsa_drake.learning.testing import tiny_episodes, tiny_train_config
+from mulsa_drake.learning.train import make_train_config, resolve_device, train, train_from_args
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """Tiny tensors: one thread is as fast and robust to other processes on the cores."""
+    prev = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(prev)
+
+
+def two_condition_episodes(duration_s=2.0):
+    conds = ["hard_slanted", "hard_slanted", "soft_slanted", "soft_slanted"]
+    return [synthetic_episode("packing", i, duration_s, camera_wh=(40, 30), tactile_wh=(40, 30),
+                              condition=c) for i, c in enumerate(conds)]
+
+
+@pytest.fixture(scope="module")
+def episodes():
+    return two_condition_episodes()
+
+
+def _cfg(**kw):
+    return tiny_train_config("mulsa", "v", epochs=4, batch_size=32, lr=1e-3,
+                             val_fraction=0.5, seed=3, device="cpu", num_threads=1,
+                             early_stopping_patience=None, **kw)
+
+
+def _metrics(history):
+    return [(r["epoch"], r["step"], r["lr"], r["train_loss"], r["train_acc"], r["val_loss"],
+             r["val_acc"]) for r in history]
+
+
+def test_resume_equals_straight_run(tmp_path, episodes):
+    cfg = _cfg()
+    straight = train(cfg, episodes, tmp_path / "straight")
+
+    class Killed(Exception):
+        pass
+
+    def kill_after_2(epoch, row):
+        if epoch == 2:
+            raise Killed
+
+    with pytest.raises(Killed):
+        train(cfg, episodes, tmp_path / "killed", on_epoch_end=kill_after_2)
+    assert read_meta(tmp_path / "killed" / "last")["train_state"]["epoch"] == 2
+    with pytest.raises(ValueError, match="resume=True"):
+        train(cfg, episodes, tmp_path / "killed")
+    resumed = train(cfg, episodes, tmp_path / "killed", resume=True)
+    assert _metrics(resumed.history) == _metrics(straight.history)
+    for (k, a), (_, b) in zip(straight.model.state_dict().items(),
+                              resumed.model.state_dict().items(), strict=True):
+        assert torch.equal(a, b), k
+    # files
+    for run in ("straight", "killed"):
+        d = tmp_path / run
+        for f in ("last.json", "last.safetensors", "best.json", "best.safetensors",
+                  "metrics.csv", "metrics.png"):
+            assert (d / f).is_file(), f
+        rows = list(csv.DictReader(open(d / "metrics.csv")))
+        assert [int(r["epoch"]) for r in rows] == [1, 2, 3, 4]
+        assert rows[0]["val_acc"] != ""
+    best = load_checkpoint(tmp_path / "straight" / "best")
+    assert best.train_state["epoch"] == straight.best_epoch
+    assert best.meta["split"]["val"] and best.meta["frontends"]["audio"] in ("shared", "private")
+    # a changed config or dataset cannot resume
+    with pytest.raises(ValueError, match="'lr'"):
+        train(dataclasses.replace(cfg, lr=5e-4), episodes,
+              tmp_path / "killed", resume=True)
+    with pytest.raises(ValueError, match="dataset hash"):
+        train(cfg, two_condition_episodes(1.5), tmp_path / "killed", resume=True)
+
+
+def test_train_from_args_quick_and_options(tmp_path):
+    eps = tiny_episodes(n=2, duration_s=1.5)
+    res = train_from_args("direct_concat", "v", eps, tmp_path / "q", quick=True, device="cpu",
+                          seed=1, epochs=1, progress=False, batch_size=16, num_threads=1)
+    assert res.epochs_run == 1
+    meta = read_meta(res.last_checkpoint)
+    assert meta["model_config"]["feature_dim"] == 64
+    assert meta["model_config"]["vision_hw"] == [48, 64]
+    assert meta["train_config"]["quick"] is True
+    assert set(meta["input_shapes"]) == {"v"}
+    # authors'-code variants train too
+    res2 = train(tiny_train_config("mulsa", "at", epochs=1, token_mode="per_modality",
+                                   head="per_dim", aux_pose_head=True, class_weighting=True,
+                                   frame_sharing=False, device="cpu"), eps, tmp_path / "v")
+    assert res2.history[0]["train_loss"] > 0
+    res3 = train(tiny_train_config("du_lstm", "vt", epochs=1, task="packing"),
+                 eps[:1], tmp_path / "d")
+    assert res3.model.config.method == "du_lstm"
+
+
+def test_pouring_task_is_inferred(tmp_path):
+    eps = tiny_episodes("pouring", n=2, duration_s=1.5)
+    res = train(tiny_train_config("mulsa", "v", epochs=1), eps, tmp_path / "p")
+    assert res.model.config.task == "pouring" and res.model.config.num_classes == 9
+
+
+def test_bad_arguments_raise_clear_errors(tmp_path):
+    eps = tiny_episodes(n=1, duration_s=1.0)
+    with pytest.raises(ValueError, match="unknown method 'transformer'"):
+        train_from_args("transformer", "vat", eps, tmp_path / "x")
+    with pytest.raises(ValueError, match="unknown modality letter"):
+        train_from_args("mulsa", "vag", eps, tmp_path / "x")
+    with pytest.raises(ValueError, match="unknown device"):
+        make_train_config("mulsa", "v", device="tpu")
+    with pytest.raises(ValueError, match="unknown training option"):
+        make_train_config("mulsa", "v", learning_rate=1.0)
+    with pytest.raises(ValueError, match="wrong task"):
+        train(tiny_train_config("mulsa", "v", epochs=1, task="pouring"), eps, tmp_path / "x")
+    with pytest.raises(ValueError, match="empty dataset"):
+        train(tiny_train_config("mulsa", "v", epochs=1), [], tmp_path / "x")
+    with pytest.raises(ValueError, match="does not match the window"):
+        make_train_config("mulsa", "v", vision_hw=(10, 10))
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="CUDA is not available"):
+            resolve_device("cuda")
+    assert resolve_device("cpu").type == "cpu"
