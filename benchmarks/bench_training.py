@@ -35,6 +35,15 @@ from mulsa_drake.learning.models import build_model, count_parameters, policy_lo
 from mulsa_drake.learning.train import available_cores, make_train_config, resolve_device
 
 
+def cpu_pressure() -> str:
+    """Linux PSI 'some avg60' (% of time runnable tasks waited for a CPU): other load."""
+    try:
+        with open("/proc/pressure/cpu") as f:
+            return f.readline().split()[2].split("=")[1] + " %"
+    except (OSError, IndexError):
+        return "n/a"
+
+
 def make_episodes(n: int, duration_s: float):
     return [synthetic_episode("packing", s, duration_s, camera_wh=(320, 240),
                               tactile_wh=(400, 300), camera_hz=30.0, tactile_hz=15.0,
@@ -128,6 +137,7 @@ def main() -> None:
     args = ap.parse_args()
     device = resolve_device(args.device)
     threads = args.threads or available_cores()
+    p0 = cpu_pressure()
     t0 = time.perf_counter()
     episodes = make_episodes(args.episodes, args.duration)
     print(f"synthetic episodes: {args.episodes} x {args.duration:.0f} s at 320x240 / 400x300 / "
@@ -142,6 +152,8 @@ def main() -> None:
                                          args.batch_size, device))
     for name in names:
         lat_rows.append(bench_latency(name, configs[name], episodes, args.latency_ticks))
+    print(f"\nCPU pressure from other processes (PSI some avg60): {p0} before, "
+          f"{cpu_pressure()} after")
     print(f"\nTraining, MulSA V+A+T, batch {args.batch_size}, device {device}, "
           f"{threads} threads, median of {args.steps} interleaved steps")
     print(f"{'config':<7} {'params':>10} {'mode':<13} {'frames/batch':>12} {'step s':>8} "
@@ -153,6 +165,9 @@ def main() -> None:
             label = "per-window" if kind == "naive" else "frame-shared"
             print(f"{r['config']:<7} {r['params']:>10,} {label:<13} {k['frames_encoded']:>12.0f} "
                   f"{k['step_s']:>8.3f} {k['samples_per_s']:>10.2f} {sp:>9}")
+    for r in train_rows:
+        print(f"{r['config']}: loader cache for {r['windows']} windows built in "
+              f"{r['cache_build_s']:.2f} s (resize, tactile difference, resample, log-mel)")
     print("\nInference, one observation per 10 Hz tick, 1 thread, median latency")
     print(f"{'config':<7} {'no cache ms':>12} {'embedding cache ms':>19} {'speed-up':>9}")
     for r in lat_rows:
