@@ -68,6 +68,58 @@ def _add_run_parser(sub) -> None:
     pk.add_argument("--json", action="store_true", help="print exactly one JSON object with the outcome")
 
 
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def _add_collect_parser(sub) -> None:
+    col = sub.add_parser(
+        "collect", help="collect scripted-expert demonstrations into a dataset",
+        description="Run the scripted expert in parallel workers and record every stream "
+                    "(camera, both GelSight pads, microphone, proprioception, actions) into a "
+                    "zarr dataset. Interrupted runs resume where they stopped.",
+    )
+    tasks = col.add_subparsers(dest="task", metavar="TASK", required=True)
+    pk = tasks.add_parser("packing", help="dense packing demonstrations",
+                          description="Collect dense-packing demonstrations (default: the four printed bases).")
+    pk.add_argument("--demos-per-base", type=_positive_int, default=10,
+                    help="successful demonstrations per base (default 10, as the paper)")
+    pk.add_argument("--bases", nargs="+", default=list(g.PRINTED_BASES),
+                    choices=list(g.PACKING_BASES), metavar="BASE",
+                    help=f"bases to collect (default: the four printed ones; choose from {', '.join(g.PACKING_BASES)})")
+    po = tasks.add_parser("pouring", help="pouring demonstrations",
+                          description="Collect pouring demonstrations over the two initial masses (60 g, 100 g).")
+    po.add_argument("--demos", type=_positive_int, default=10,
+                    help="successful demonstrations in all, split evenly over 60 g and 100 g (default 10)")
+    for p in (pk, po):
+        p.add_argument("--out", type=Path, required=True, help="dataset folder (created, or resumed)")
+        p.add_argument("--workers", type=_positive_int, default=None, help="worker processes (default: cores)")
+        p.add_argument("--keep-failed", action="store_true",
+                       help="keep failed expert episodes in the dataset, counted as demonstrations (default: only successes count; failures are listed in failed/)")
+        p.add_argument("--scenario", type=Path, default=None, help="scenario YAML (see diagrams/)")
+        p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _add_dataset_parser(sub) -> None:
+    ds = sub.add_parser("dataset", help="inspect a demonstration dataset",
+                        description="Summarise a dataset or render one episode.")
+    cmds = ds.add_subparsers(dest="dataset_command", metavar="ACTION", required=True)
+    info = cmds.add_parser("info", help="episodes per condition, durations, success rate, action histogram")
+    info.add_argument("path", type=Path)
+    info.add_argument("--json", action="store_true", help="print one JSON object")
+    view = cmds.add_parser("view", help="video of one episode: camera | tactile | log-mel, action overlay")
+    view.add_argument("path", type=Path)
+    view.add_argument("--episode", default="0", help="episode index (0-based) or id")
+    view.add_argument("--out", type=_out_path, default=None, metavar="OUT.mp4", help="video to write")
+    view.add_argument("--wav", type=_out_path, default=None, metavar="OUT.wav", help="export the audio")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="mulsa",
@@ -75,6 +127,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     _add_run_parser(sub)
+    _add_collect_parser(sub)
+    _add_dataset_parser(sub)
     return parser
 
 
@@ -134,7 +188,60 @@ def cmd_run(args) -> int:
     return 0
 
 
-COMMANDS = {"run": cmd_run}
+def cmd_collect(args) -> int:
+    from mulsa_drake.config import ConfigError, Scenario, load_scenario
+    from mulsa_drake.data.collect import collect
+    from mulsa_drake.data.store import DatasetError
+
+    try:
+        base = load_scenario(args.scenario) if args.scenario else Scenario()
+    except ConfigError as e:
+        raise CliError(str(e)) from None
+    base.task = args.task
+    if args.task == "packing":
+        conditions, per = list(dict.fromkeys(args.bases)), args.demos_per_base
+    else:
+        if args.demos % 2:
+            raise CliError(f"--demos {args.demos} must be even: it is split evenly over 60 g and 100 g")
+        conditions, per = ["mass_60", "mass_100"], args.demos // 2
+    try:
+        report = collect(base, conditions, per, args.out, workers=args.workers, keep_failed=args.keep_failed,
+                         progress=not args.no_progress)
+    except (DatasetError, ConfigError, ValueError) as e:
+        raise CliError(str(e)) from None
+    print(f"{args.out}: {sum(report.successes.values())} demonstrations "
+          f"({', '.join(f'{c} {n}' for c, n in report.successes.items())}); "
+          f"{report.new_episodes} new episodes, {report.skipped} found from an earlier run; "
+          f"expert success rate {report.success_rate:.2f}; {report.wall_time:.0f} s")
+    if report.failed_ids:
+        print("failed expert episodes (kept out of the dataset): " + ", ".join(report.failed_ids))
+    return 0
+
+
+def cmd_dataset(args) -> int:
+    from mulsa_drake.data.inspect import export_wav, format_summary, render_episode_video, summarize
+    from mulsa_drake.data.store import Dataset, DatasetError
+
+    try:
+        ds = Dataset.open(args.path)
+        if args.dataset_command == "info":
+            s = summarize(ds)
+            print(json.dumps(s) if args.json else format_summary(s))
+            return 0
+        key = int(args.episode) if args.episode.isdigit() else args.episode
+        rec = ds.episode(key)
+        if not args.out and not args.wav:
+            raise CliError("dataset view needs --out OUT.mp4 and/or --wav OUT.wav")
+        if args.out:
+            print(f"video written to {render_episode_video(rec, args.out)}")
+        if args.wav:
+            print(f"audio written to {export_wav(rec, args.wav)}")
+    except (DatasetError, KeyError) as e:
+        raise CliError(str(e).strip('"')) from None
+    return 0
+
+
+COMMANDS = {"run": cmd_run, "collect": cmd_collect, "dataset": cmd_dataset}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -143,6 +143,18 @@ class MicrophoneParams:
 
 
 @dataclass
+class RecordingParams:
+    """What an EpisodeRecorder stores (mulsa_drake.data)."""
+
+    # GelSight images and pressure maps are stored at this rate (the policy reads
+    # 10 Hz); markers and wrenches at the sensor's full rate. Must divide it.
+    tactile_image_hz: float = 10.0
+
+    def validate(self) -> None:
+        _check_positive("recording.tactile_image_hz", self.tactile_image_hz)
+
+
+@dataclass
 class Scenario:
     """Everything needed to build a station and run an episode of a task."""
 
@@ -152,6 +164,7 @@ class Scenario:
     camera: CameraParams = field(default_factory=CameraParams)
     gelsight: GelSightParams = field(default_factory=GelSightParams)
     microphone: MicrophoneParams = field(default_factory=MicrophoneParams)
+    recording: RecordingParams = field(default_factory=RecordingParams)
     packing: PackingParams = field(default_factory=PackingParams)
     policy_rate_hz: float = 10.0
 
@@ -163,6 +176,13 @@ class Scenario:
         self.camera.validate()
         self.gelsight.validate()
         self.microphone.validate()
+        self.recording.validate()
+        if self.gelsight.enabled:
+            ratio = self.gelsight.sensor.update_rate_hz / self.recording.tactile_image_hz
+            if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+                raise ConfigError(
+                    f"recording.tactile_image_hz={self.recording.tactile_image_hz} must divide the GelSight rate "
+                    f"{self.gelsight.sensor.update_rate_hz} Hz")
         self.packing.validate()
         _check_positive("policy_rate_hz", self.policy_rate_hz)
         return self

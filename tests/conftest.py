@@ -14,10 +14,14 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 def packing_scenario_factory():
     from mulsa_drake.config import Scenario
 
-    def make(base: str = "hard_slanted", camera: bool = False, **packing):
+    def make(base: str = "hard_slanted", camera: bool = False, sensors: bool = False, **packing):
+        """A packing scenario; camera, GelSight and microphone off unless asked for
+        (the task's physics does not depend on them, and tests run faster)."""
         sc = Scenario()
         sc.packing.base = base
         sc.camera.enabled = camera
+        sc.gelsight.enabled = sensors
+        sc.microphone.enabled = sensors
         for k, v in packing.items():
             setattr(sc.packing, k, v)
         return sc.validate()

@@ -22,7 +22,7 @@ EXPECTED_OUTPUTS = [
 
 
 def test_exported_ports(packing_scenario_factory):
-    st = build_station(packing_scenario_factory(camera=True))
+    st = build_station(packing_scenario_factory(camera=True, sensors=True))
     inputs, outputs = st.port_names()
     assert inputs == EXPECTED_INPUTS
     assert sorted(outputs) == sorted(EXPECTED_OUTPUTS)
@@ -68,7 +68,7 @@ class _Probe:
 
 
 def test_arm_holds_pose_under_gravity_with_the_peg(packing_scenario_factory):
-    probe = _Probe(packing_scenario_factory(), np.zeros((20, 3)), duration=2.0)
+    probe = _Probe(packing_scenario_factory(sensors=True), np.zeros((20, 3)), duration=2.0)
     p0 = probe.log[2]["p"]  # after the grasp has settled (0.3 s)
     drift = max(np.linalg.norm(e["p"] - p0) for e in probe.log[2:])
     assert drift < 1e-3

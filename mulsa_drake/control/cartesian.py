@@ -53,6 +53,7 @@ class CartesianDisplacementCommand(LeafSystem):
     """Integrates discrete actions into a TCP goal pose ``X_WT_desired``.
 
     At each policy tick t_k (period ``1 / rate_hz``) the ``action`` input is read
+    (the action the policy decided at t_{k-1})
     and the commanded displacement s advances by one step per action dimension,
     clamped to the workspace box. Between ticks the goal moves linearly from the
     previous to the new s, so the arm moves smoothly at step/period (5 mm/s for
@@ -72,7 +73,10 @@ class CartesianDisplacementCommand(LeafSystem):
         self.DeclareVectorInputPort("action", d)
         self._state = self.DeclareDiscreteState(2 * d + 1)
         self._X0 = self.DeclareAbstractParameter(AbstractValue.Make(RigidTransform()))
-        self.DeclarePeriodicDiscreteUpdateEvent(self._period, 0.0, self._tick)
+        # An unrestricted update runs before every discrete update at the same
+        # instant, so the command always reads the action the policy decided at the
+        # previous tick, however the policy updates (one tick of policy latency).
+        self.DeclarePeriodicUnrestrictedUpdateEvent(self._period, 0.0, self._tick)
         self.DeclareAbstractOutputPort(
             "X_WT_desired", lambda: AbstractValue.Make(RigidTransform()), self._calc_pose,
             prerequisites_of_calc={self.time_ticket(), self.discrete_state_ticket(self._state),
@@ -92,7 +96,7 @@ class CartesianDisplacementCommand(LeafSystem):
         context.get_mutable_abstract_parameter(int(self._X0)).set_value(X_WT0)
         context.get_mutable_discrete_state(self._state).SetFromVector(np.zeros(2 * self._d + 1))
 
-    def _tick(self, context, discrete_state):
+    def _tick(self, context, state):
         x = context.get_discrete_state(self._state).get_value()
         d = self._d
         s_next = x[d:2 * d]
@@ -100,7 +104,7 @@ class CartesianDisplacementCommand(LeafSystem):
         action = port.Eval(context) if port.HasValue(context) else np.zeros(d)
         step = self._space.displacement(action)
         s_new = np.clip(s_next + step, self._space.lower, self._space.upper)
-        discrete_state.get_mutable_vector(self._state).SetFromVector(
+        state.get_mutable_discrete_state(self._state).SetFromVector(
             np.concatenate([s_next, s_new, [context.get_time()]])
         )
 

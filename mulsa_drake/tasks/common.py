@@ -8,7 +8,6 @@ import os
 import sys
 import time
 from dataclasses import asdict, dataclass, field
-from fractions import Fraction
 
 import numpy as np
 from pydrake.common.value import AbstractValue
@@ -164,33 +163,40 @@ class EpisodeLoop:
             vis.DeleteRecording()
             vis.StartRecording(False)
         self.simulator.Initialize()
-        tick = Fraction(1) / Fraction(self.station.scenario.policy_rate_hz).limit_denominator(1000)
-        schedules = [(Fraction(1) / Fraction(r).limit_denominator(1000), cb) for r, cb in observers]
+        # The k-th instant of a stream of period p is k * p in floating point,
+        # exactly as Drake computes periodic event times, so each stop lands on its
+        # events; every stream keeps its own counter.
+        tick = 1.0 / self.station.scenario.policy_rate_hz
+        periods = [1.0 / r for r, _ in observers]
+        counts = [1] * len(observers)
+        k_tick = 1
         limit = self.task.time_limit(self.station)
         wall0 = time.perf_counter()
         outcome = None
-        t = Fraction(0)
-        if schedules:
+        if observers:
             with native_stdout_silenced():
                 self.simulator.AdvancePendingEvents()  # the samples taken at t = 0
-        for _, cb in schedules:
+        for _, cb in observers:
             cb(self.context)
         while outcome is None:
-            candidates = [(t // tick + 1) * tick] + [(t // p + 1) * p for p, _ in schedules]
-            t = min(candidates)
+            t_tick = k_tick * tick
+            t_obs = [n * p for n, p in zip(counts, periods)]
+            t = min([t_tick] + t_obs)
             with native_stdout_silenced():
-                self.simulator.AdvanceTo(float(t))
-                if schedules:
+                self.simulator.AdvanceTo(t)
+                if observers:
                     self.simulator.AdvancePendingEvents()
-            for period, cb in schedules:
-                if t % period == 0:
+            for i, (_, cb) in enumerate(observers):
+                if t_obs[i] == t:
                     cb(self.context)
-            if t % tick != 0:
+                    counts[i] += 1
+            if t_tick != t:
                 continue
+            k_tick += 1
             if on_tick is not None:
                 on_tick(self.context)
             outcome = self.task.check(self.station, self.context)
-            if outcome is None and float(t) >= limit - 1e-9:
+            if outcome is None and t >= limit - 1e-9:
                 outcome = Outcome(False, "timeout")
         outcome.sim_time = self.context.get_time()
         outcome.wall_time = time.perf_counter() - wall0

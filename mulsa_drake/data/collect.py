@@ -1,0 +1,181 @@
+"""Parallel collection of scripted-expert demonstrations into a dataset.
+
+``collect(base_scenario, conditions, demos_per_condition, out)`` runs the expert
+in worker processes (one station per process and condition, reused across
+episodes) until every condition has its number of successful demonstrations,
+trying seeds 0, 1, 2, ... in order, so the dataset does not depend on the number
+of workers. Each episode is written atomically by its worker; failed expert
+episodes go to ``failed/`` (out of the training set) unless ``keep_failed``.
+Re-running the same collection resumes: ids already present are skipped. With
+``keep_failed`` every attempted episode is stored and counts as a demonstration.
+"""
+
+from __future__ import annotations
+
+import copy
+import multiprocessing as mp
+import os
+import time
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from mulsa_drake.config import Scenario, dump_scenario, load_scenario
+from mulsa_drake.data.recorder import condition_of, episode_id
+from mulsa_drake.data.store import Dataset, DatasetError
+
+
+@dataclass
+class CollectionReport:
+    """What a collection did (counts include episodes found from earlier runs)."""
+
+    out: str
+    successes: dict = field(default_factory=dict)  # condition -> demonstrations in the dataset
+    failures: dict = field(default_factory=dict)  # condition -> failed expert attempts (kept or not)
+    new_episodes: int = 0
+    skipped: int = 0
+    wall_time: float = 0.0
+    sim_time: float = 0.0
+    failed_ids: list = field(default_factory=list)
+
+    keep_failed: bool = False
+
+    @property
+    def success_rate(self) -> float:
+        """Expert successes over attempts."""
+        stored, bad = sum(self.successes.values()), sum(self.failures.values())
+        attempts = stored + (0 if self.keep_failed else bad)
+        return (attempts - bad) / attempts if attempts else float("nan")
+
+
+def scenario_for(base: Scenario, condition: str) -> Scenario:
+    """The scenario of one dataset condition (a packing base, or ``mass_<g>`` for pouring)."""
+    sc = copy.deepcopy(base)
+    if sc.task == "packing":
+        sc.packing.base = condition
+    else:
+        if not condition.startswith("mass_"):
+            raise ValueError(f"pouring condition must be mass_<grams>, got {condition!r}")
+        sc.pouring.initial_mass_g = float(condition[len("mass_"):])
+    return sc.validate()
+
+
+# ------------------------------------------------------------------ worker side
+_LOOPS: dict = {}
+
+
+def _worker_init() -> None:
+    import logging
+
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    logging.getLogger("drake").setLevel(logging.WARNING)
+    try:
+        import torch
+
+        torch.set_num_threads(1)
+    except ImportError:  # pragma: no cover - torch is a dependency
+        pass
+
+
+def _run_one(scenario_yaml: str, seed: int, out: str, keep_failed: bool) -> dict:
+    from mulsa_drake.data.recorder import record_episode
+    from mulsa_drake.episodes import expert_for, task_for
+    from mulsa_drake.station import build_station
+    from mulsa_drake.tasks.common import EpisodeLoop
+
+    loop = _LOOPS.get(scenario_yaml)
+    if loop is None:
+        sc = load_scenario(data=scenario_yaml)
+        st = build_station(sc)
+        loop = _LOOPS[scenario_yaml] = EpisodeLoop(st, expert_for(st), task_for(sc))
+    sc = loop.station.scenario
+    rec = record_episode(sc, seed, loop=loop)
+    eid = episode_id(sc, seed)
+    ds = Dataset.open(out)
+    if rec.outcome.success or keep_failed:
+        ds.write_episode(eid, rec.arrays, rec.attrs)
+    else:
+        ds.write_failure(eid, rec.attrs)
+    return {"id": eid, "condition": condition_of(sc), "success": rec.outcome.success,
+            "reason": rec.outcome.reason, "sim_time": rec.outcome.sim_time}
+
+
+# ------------------------------------------------------------------ parent side
+def collect(base: Scenario, conditions: list[str], demos_per_condition: int, out: str | Path, *,
+            workers: int | None = None, keep_failed: bool = False, max_attempts_factor: int = 3,
+            progress: bool = True, seed_offset: int = 0) -> CollectionReport:
+    """Collects ``demos_per_condition`` successful expert demonstrations per condition."""
+    if demos_per_condition < 1:
+        raise ValueError(f"the number of demonstrations must be >= 1, got {demos_per_condition}")
+    if not conditions:
+        raise ValueError("no conditions to collect")
+    scenarios = {c: scenario_for(base, c) for c in conditions}  # validates before writing anything
+    ds = Dataset.create_or_open(out, base.task, {"created_by": "mulsa collect"})
+    workers = workers or os.cpu_count() or 1
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    report = CollectionReport(out=str(out), keep_failed=keep_failed)
+    yaml_of = {c: dump_scenario(sc) for c, sc in scenarios.items()}
+    next_seed = {c: seed_offset for c in conditions}
+    attempts = {c: 0 for c in conditions}
+    ok = {c: 0 for c in conditions}
+    bad = {c: 0 for c in conditions}
+
+    t0 = time.perf_counter()
+    pending: dict = {}
+    bar = _progress(sum(demos_per_condition for _ in conditions), progress)
+
+    def schedule(pool) -> None:
+        for c in conditions:
+            inflight = sum(1 for cc in pending.values() if cc == c)
+            while ok[c] + inflight < demos_per_condition and attempts[c] < max_attempts_factor * demos_per_condition:
+                seed = next_seed[c]
+                next_seed[c] += 1
+                attempts[c] += 1
+                eid = episode_id(scenarios[c], seed)
+                stored = ds.stored_success(eid)
+                if stored is not None:  # done by an earlier (perhaps interrupted) run
+                    report.skipped += 1
+                    if stored or (keep_failed and (ds.root / "episodes" / eid).is_dir()):
+                        ok[c] += 1
+                        bar.update(1)
+                    if not stored:
+                        bad[c] += 1
+                    continue
+                fut = pool.submit(_run_one, yaml_of[c], seed, str(ds.root), keep_failed)
+                pending[fut] = c
+                inflight += 1
+
+    ctx = mp.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init) as pool:
+        schedule(pool)
+        while pending:
+            done, _ = wait(list(pending), return_when=FIRST_COMPLETED)
+            for fut in done:
+                c = pending.pop(fut)
+                r = fut.result()
+                report.new_episodes += 1
+                report.sim_time += r["sim_time"]
+                if r["success"] or keep_failed:
+                    ok[c] += 1
+                    bar.update(1)
+                if not r["success"]:
+                    bad[c] += 1
+                    report.failed_ids.append(f"{r['id']} ({r['reason']})")
+                n_ok, n_bad = sum(ok.values()), sum(bad.values())
+                bar.set_postfix_str(f"success {n_ok}/{n_ok + n_bad}")
+            schedule(pool)
+    bar.close()
+    report.successes, report.failures = dict(ok), dict(bad)
+    report.wall_time = time.perf_counter() - t0
+    short = {c: demos_per_condition - ok[c] for c in conditions if ok[c] < demos_per_condition}
+    if short:
+        raise DatasetError(f"the expert could not produce enough successful demonstrations within "
+                           f"{max_attempts_factor}x attempts: missing {short}")
+    return report
+
+
+def _progress(total: int, enabled: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc="demonstrations", unit="ep", disable=not enabled, dynamic_ncols=True)
