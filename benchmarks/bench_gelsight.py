@@ -1,23 +1,30 @@
-"""Benchmark of the GelSight sensor: ms per frame per pad, split into stages, and the
-real-time factor of a small scene with the sensor off vs on (30 Hz), measured side by side.
+"""Benchmark of the GelSight sensor: ms per frame per pad, split into stages (small pad scenes
+and the packing station's own grasp), the real-time factor of a small scene with the sensor off
+vs on (30 Hz), and the packing station's real-time factor over one scripted-expert episode with
+both GelSight sensors at 30 Hz vs disabled (same base and seed, camera and microphone off in
+both, runs alternating in one process).
 
-Usage: .venv/bin/python benchmarks/bench_gelsight.py [--quick]
+Usage: .venv/bin/python benchmarks/bench_gelsight.py [--quick] [--skip-small] [--base B]
 
-Single-threaded OpenCV (cv2.setNumThreads(1)) so the numbers are per core.
+Single-threaded OpenCV (cv2.setNumThreads(1)) so the numbers are per core. The load average
+is printed: on a shared machine, compare only numbers from the same run.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 
-import cv2
-import numpy as np
-from pydrake.systems.analysis import Simulator
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-from mulsa_drake.sensors.gelsight import GelSightConfig
-from mulsa_drake.sensors.gelsight_scenes import build_press_scene
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+from pydrake.systems.analysis import Simulator  # noqa: E402
+
+from mulsa_drake.sensors.gelsight import GelSightConfig  # noqa: E402
+from mulsa_drake.sensors.gelsight_scenes import build_press_scene  # noqa: E402
 
 STAGES = ("extract", "rasterise", "shading")
 
@@ -35,18 +42,7 @@ def frame_timing(indenter, cfg, reps):
     sctx = sensor.GetMyContextFromRoot(ctx)
     contacts = sensor.pad_contacts(sctx)
     nverts = sum(len(c.vertices_S) for c in contacts if not c.is_point)
-    for _ in range(20):  # warm-up
-        sensor.render_timed(sctx, {})
-    per = {k: [] for k in (*STAGES, "total")}
-    for _ in range(reps):
-        tm = {}
-        t0 = time.perf_counter()
-        sensor.render_timed(sctx, tm)
-        per["total"].append(time.perf_counter() - t0)
-        for k in STAGES:
-            per[k].append(tm.get(k, 0.0))
-    med = {k: statistics.median(v) * 1e3 for k, v in per.items()}
-    best = min(per["total"]) * 1e3
+    med, best = _stage_stats(sensor, sctx, reps)
     # No-contact frame (indenter lifted).
     ctx0 = scene.make_context(-1.0, q0=0.005)
     Simulator(scene.diagram, ctx0).AdvanceTo(0.05)
@@ -90,12 +86,125 @@ def rtf(with_sensor, sim_s, cfg):
     return sim_s / wall, wall, (acc[0] / acc[1] * 1e3 if acc[1] else float("nan")), acc[1]
 
 
+def _stage_stats(sensor, sctx, reps):
+    """Median stage times (ms), best total (ms) of `reps` renders from the current inputs."""
+    for _ in range(20):  # warm-up
+        sensor.render_timed(sctx, {})
+    per = {k: [] for k in (*STAGES, "total")}
+    for _ in range(reps):
+        tm = {}
+        t0 = time.perf_counter()
+        sensor.render_timed(sctx, tm)
+        per["total"].append(time.perf_counter() - t0)
+        for k in STAGES:
+            per[k].append(tm.get(k, 0.0))
+    return {k: statistics.median(v) * 1e3 for k, v in per.items()}, min(per["total"]) * 1e3
+
+
+def _station_scenario(base: str, gelsight: bool):
+    from mulsa_drake.config import Scenario
+
+    sc = Scenario()
+    sc.packing.base = base
+    sc.camera.enabled = False
+    sc.microphone.enabled = False
+    sc.gelsight.enabled = gelsight
+    return sc.validate()
+
+
+def station_frame_timing(base, reps):
+    """Stage costs of one pad in the packing station: the peg held in the grasp (0.5 s after
+    the episode start), i.e. the contact the pads render for most of every episode."""
+    from mulsa_drake.station import build_station
+    from mulsa_drake.tasks.packing import PackingTask
+
+    st = build_station(_station_scenario(base, True))
+    ctx = st.diagram.CreateDefaultContext()
+    PackingTask(st.scenario).reset(st, ctx, 0)
+    Simulator(st.diagram, ctx).AdvanceTo(0.5)
+    sensor = st.systems["gelsight_left"]
+    sctx = sensor.GetMyContextFromRoot(ctx)
+    nverts = sum(len(c.vertices_S) for c in sensor.pad_contacts(sctx) if not c.is_point)
+    med, best = _stage_stats(sensor, sctx, reps)
+    return nverts, med, best
+
+
+def _timed_sensors(station):
+    """Wraps each GelSight sensor's contact extraction and rendering to accumulate their wall
+    time; returns the accumulator [seconds, frames]."""
+    acc = [0.0, 0]
+    for side in ("left", "right"):
+        sensor = station.systems.get(f"gelsight_{side}")
+        if sensor is None:
+            continue
+        extract, render = sensor.pad_contacts, sensor.renderer.render
+
+        def timed_extract(context, _f=extract):
+            t0 = time.perf_counter()
+            out = _f(context)
+            acc[0] += time.perf_counter() - t0
+            return out
+
+        def timed_render(*a, _f=render, **kw):
+            t0 = time.perf_counter()
+            out = _f(*a, **kw)
+            acc[0] += time.perf_counter() - t0
+            acc[1] += 1
+            return out
+
+        sensor.pad_contacts, sensor.renderer.render = timed_extract, timed_render
+    return acc
+
+
+def station_episode(base, seed, gelsight):
+    """One scripted-expert episode: (outcome, wall s, sensor s, pad-frames)."""
+    from mulsa_drake.episodes import expert_for, task_for
+    from mulsa_drake.station import build_station
+    from mulsa_drake.tasks.common import EpisodeLoop
+
+    sc = _station_scenario(base, gelsight)
+    st = build_station(sc)
+    acc = _timed_sensors(st)
+    loop = EpisodeLoop(st, expert_for(st), task_for(sc))
+    t0 = time.perf_counter()
+    out = loop.run(seed)
+    return out, time.perf_counter() - t0, acc[0], acc[1]
+
+
+def station_rtf_table(base, seed, reps):
+    print(f"\nPacking station, one scripted-expert episode ({base}, seed {seed}), camera and "
+          "microphone off; GelSight off / both pads at 30 Hz, alternating")
+    print("| run | GelSight | outcome | sim s | wall s | RTF | pad-frames | sensor s | "
+          "sensor ms per pad-frame |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    best = {False: 0.0, True: 0.0}
+    for rep in range(reps):
+        for on in (False, True):
+            out, wall, sens, n = station_episode(base, seed, on)
+            rtf = out.sim_time / wall
+            best[on] = max(best[on], rtf)
+            per = f"{sens / n * 1e3:.2f}" if n else "-"
+            print(f"| {rep} | {'30 Hz' if on else 'off'} | {out.reason} | {out.sim_time:.1f} | "
+                  f"{wall:.1f} | {rtf:.2f} | {n} | {sens:.2f} | {per} |", flush=True)
+    loss = 1.0 - best[True] / best[False]
+    print(f"best RTF: off {best[False]:.2f}, on {best[True]:.2f}: loss {100 * loss:.1f} %")
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="fewer repetitions")
+    ap.add_argument("--skip-small", action="store_true",
+                    help="only the packing-station rows and the station real-time factor")
+    ap.add_argument("--base", default="hard_slanted", help="packing base of the station runs")
     args = ap.parse_args()
     cv2.setNumThreads(1)
+    print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     reps = 50 if args.quick else 300
+    if args.skip_small:
+        _station_rows(args.base, reps)
+        station_rtf_table(args.base, 0, 1 if args.quick else 2)
+        print(f"numpy {np.__version__}, opencv {cv2.__version__}")
+        return
     base = dict(gel_modulus_pa=6e5)  # matches the 3 mm, 3e5 Pa Drake pad of the scenes
     sizes = [
         ("400x300", GelSightConfig(**base)),
@@ -111,6 +220,7 @@ def main():
             nv, med, best, idle = frame_timing(ind, cfg, reps)
             print(f"{label:12s} {ind:9s} {nv:5d} {med['extract']:8.3f} {med['rasterise']:8.3f} "
                   f"{med['shading']:8.3f} {med['total']:8.3f} {best:7.3f} {idle:10.3f}")
+    _station_rows(args.base, reps)
     sim_s = 1.0 if args.quick else 3.0
     print(f"\nReal-time factor, pad + cylinder pressed by 5 N, SAP 2 ms, {sim_s:g} s simulated")
     print(f"{'run':5s} {'sensor':8s} {'RTF':>7s} {'wall s':>8s} {'frames':>6s} "
@@ -126,7 +236,15 @@ def main():
     added_ms = (1.0 / on - 1.0 / off) * 1e3
     print(f"best: off {off:.2f}, on {on:.2f} (x{on / off:.2f}); sensor adds "
           f"{added_ms:.1f} ms wall per simulated second = {added_ms / 30:.2f} ms per frame")
+    station_rtf_table(args.base, 0, 1 if args.quick else 2)
     print(f"numpy {np.__version__}, opencv {cv2.__version__}")
+
+
+def _station_rows(base, reps):
+    nv, med, best = station_frame_timing(base, reps)
+    print(f"{'400x300':12s} {'station':9s} {nv:5d} {med['extract']:8.3f} {med['rasterise']:8.3f} "
+          f"{med['shading']:8.3f} {med['total']:8.3f} {best:7.3f} {'-':>10s}   "
+          "(peg in the Panda's grasp, 20 N)")
 
 
 if __name__ == "__main__":

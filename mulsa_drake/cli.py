@@ -101,7 +101,8 @@ def _add_collect_parser(sub) -> None:
         p.add_argument("--out", type=Path, required=True, help="dataset folder (created, or resumed)")
         p.add_argument("--workers", type=_positive_int, default=None, help="worker processes (default: cores)")
         p.add_argument("--keep-failed", action="store_true",
-                       help="keep failed expert episodes in the dataset, counted as demonstrations (default: only successes count; failures are listed in failed/)")
+                       help="keep failed expert episodes in the dataset, counted as demonstrations "
+                            "(default: only successes count; failures are listed in failed/)")
         p.add_argument("--scenario", type=Path, default=None, help="scenario YAML (see diagrams/)")
         p.add_argument("--no-progress", action="store_true", help="no progress bar")
 

@@ -68,11 +68,12 @@ __all__ = [
 
 def _polygon_triangles(face_data) -> np.ndarray:
     """Fan-triangulates Drake's PolygonSurfaceMesh face_data ([n, v0..v(n-1), n, ...])."""
-    fd = np.asarray(face_data, dtype=np.int64)
+    fd_list = list(face_data)  # walking a list of ints is much faster than numpy scalars
+    fd = np.asarray(fd_list, dtype=np.int64)
     starts, sizes = [], []
-    i, n_fd = 0, len(fd)
+    i, n_fd = 0, len(fd_list)
     while i < n_fd:
-        n = int(fd[i])
+        n = fd_list[i]
         starts.append(i + 1)
         sizes.append(n)
         i += n + 1

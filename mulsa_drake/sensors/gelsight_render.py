@@ -312,16 +312,16 @@ def rasterize_linear(xy_px: np.ndarray, values: np.ndarray, shape: tuple[int, in
          ).astype(np.float64)
     xl = np.full(len(tri), np.inf)
     xr = np.full(len(tri), -np.inf)
-    for i, j in ((0, 1), (1, 2), (2, 0)):  # edge from corner i to corner j
-        xa, ya = np.take(X[:, i], tri), np.take(Y[:, i], tri)
-        xb, yb = np.take(X[:, j], tri), np.take(Y[:, j], tri)
-        dy = yb - ya
-        ok = (y >= np.minimum(ya, yb) - eps) & (y <= np.maximum(ya, yb) + eps) & (dy != 0)
-        with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for i, j in ((0, 1), (1, 2), (2, 0)):  # edge from corner i to corner j
+            xa, ya = np.take(X[:, i], tri), np.take(Y[:, i], tri)
+            xb, yb = np.take(X[:, j], tri), np.take(Y[:, j], tri)
+            dy = yb - ya
+            ok = (y >= np.minimum(ya, yb) - eps) & (y <= np.maximum(ya, yb) + eps) & (dy != 0)
             u = np.clip((y - ya) / dy, 0.0, 1.0)  # bounded even for near-flat edges
-        x = xa + u * (xb - xa)
-        np.minimum(xl, np.where(ok, x, np.inf), out=xl)
-        np.maximum(xr, np.where(ok, x, -np.inf), out=xr)
+            x = xa + u * (xb - xa)
+            np.minimum(xl, np.where(ok, x, np.inf), out=xl)
+            np.maximum(xr, np.where(ok, x, -np.inf), out=xr)
     valid = xr >= xl
     c0 = np.maximum(np.ceil(np.where(valid, xl, 0.0) - eps), 0).astype(np.int64)
     c1 = np.minimum(np.floor(np.where(valid, xr, -1.0) + eps), cols - 1).astype(np.int64)
@@ -353,6 +353,7 @@ class GelSightRenderer:
         self.xc = (np.arange(self.Wc) + 0.5 - self.Wc / 2.0) * self.pc_m
         self.yc = (np.arange(self.Hc) + 0.5 - self.Hc / 2.0) * self.pc_m
         self.blur_c = cfg.blur_sigma_mm * 1e-3 / self.pc_m  # blur sigma in coarse pixels
+        self._px_origin = np.array([self.Wc / 2.0 - 0.5, self.Hc / 2.0 - 0.5])  # So in pixels
         az = np.deg2rad(np.asarray(cfg.light_azimuths_deg, dtype=np.float64))
         el = math.radians(cfg.light_elevation_deg)
         self._light_cos = np.cos(az) * math.cos(el)  # horizontal part of l (x_S)
@@ -448,6 +449,9 @@ class GelSightRenderer:
                         cov += (ox + sx - fx) ** 2 + (oy + sy - fy) ** 2 <= r_px**2
                 cov /= 16.0
                 stamps[iy, ix] = np.rint(256.0 * (1.0 - self.config.marker_darkness * cov))
+        # Drop footprint pixels that no sub-pixel position darkens (keep = 256 everywhere).
+        used = (stamps.reshape(q * q, -1) < 256).any(axis=0)
+        ox, oy, stamps = ox[used], oy[used], stamps[..., used]
         self._stamp_keep = np.repeat(stamps.reshape(q * q, -1), nch, axis=1)  # (q*q, k*nch)
         self._stamp_ox, self._stamp_oy, self._stamp_nch = ox, oy, nch
         self._stamp_off = self._stamp_offsets(self.W)
@@ -488,9 +492,9 @@ class GelSightRenderer:
         base = ((ic[:, 1] - origin[0]) * width + (ic[:, 0] - origin[1])) * img16.shape[2]
         flat = (base[:, None] + off[None, :]).ravel()
         view = img16.reshape(-1)
-        vals = np.take(view, flat).astype(np.int32)
-        vals *= self._stamp_keep[qi[:, 1] * q + qi[:, 0]].ravel()
-        vals >>= 8
+        keep = np.take(self._stamp_keep, qi[:, 1] * q + qi[:, 0], axis=0).ravel()
+        vals = np.multiply(np.take(view, flat), keep, dtype=np.int32)
+        np.right_shift(vals, 8, out=vals)
         np.put(view, flat, vals)
 
     def _noise_window(self, sample_index: int):
@@ -524,12 +528,15 @@ class GelSightRenderer:
 
     def _contact_fields(self, contacts: list[PadContact]):
         """Rasterises all patches: returns per-contact pressure (n, Hc, Wc), geometric depth
-        (Hc, Wc, max over patches) and the vertex-level cross-check sums."""
+        (Hc, Wc, max over patches; zeros unless indentation_source is 'geometric') and the
+        vertex-level cross-check sums."""
         cfg = self.config
         n = len(contacts)
         press = np.zeros((n, self.Hc, self.Wc), np.float32)
         depth = np.zeros((self.Hc, self.Wc), np.float32)
-        buf = np.zeros((2, self.Hc, self.Wc), np.float32)
+        # The geometric depth map is only rasterised when it drives the indentation.
+        geometric = cfg.indentation_source == "geometric"
+        buf = np.zeros((2 if geometric else 1, self.Hc, self.Wc), np.float32)
         sum_dp = sum_dg = field_sum = solver_sum = 0.0
         for i, c in enumerate(contacts):
             if c.is_point:
@@ -547,26 +554,29 @@ class GelSightRenderer:
             V, P, T = c.vertices_S, np.maximum(c.pressures, 0.0), c.triangles
             if T is None or len(T) == 0:
                 continue
+            # Corners in internal-grid pixel coordinates (pixel (r, c) centre at (c, r)).
+            xy = V[:, :2] * (1.0 / self.pc_m) + self._px_origin
+            xy_t = np.take(xy, T, axis=0)  # (m, 3, 2)
+            p_t = np.take(P, T)  # (m, 3)
             # Exact integral of the piecewise-linear field over the patch projected on the pad
             # plane (= its normal force), used to make the map consistent with the solver.
-            a = V[T[:, 1], :2] - V[T[:, 0], :2]
-            b = V[T[:, 2], :2] - V[T[:, 0], :2]
-            area_xy = 0.5 * np.abs(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])
-            f_field = float((area_xy * P[T].mean(axis=1)).sum())
+            a, b = xy_t[:, 1] - xy_t[:, 0], xy_t[:, 2] - xy_t[:, 0]
+            area_xy = np.abs(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]) * (0.5 * self.area_c)
+            f_field = float(area_xy @ p_t.sum(axis=1)) / 3.0
             f_solver = max(0.0, -float(c.F_So_S[5]))
             field_sum += f_field
             solver_sum += f_solver
             if cfg.pressure_normalization == "solver_force":
-                P = P * (f_solver / f_field) if f_field > 0 else np.zeros_like(P)
-            xy = np.empty((len(V), 2))
-            xy[:, 0] = V[:, 0] / self.pc_m + self.Wc / 2.0 - 0.5
-            xy[:, 1] = V[:, 1] / self.pc_m + self.Hc / 2.0 - 0.5
+                scale = f_solver / f_field if f_field > 0 else 0.0
+                P, p_t = P * scale, p_t * scale
             dg = np.maximum(-V[:, 2], 0.0)
-            vals = np.stack([P, dg], axis=1)[T]  # (m, 3, 2)
+            vals = (np.stack([p_t, np.take(dg, T)], axis=2) if geometric
+                    else p_t[:, :, None])  # (m, 3, K)
             buf.fill(0.0)
-            rasterize_linear(xy[T], vals, (self.Hc, self.Wc), out=buf)
+            rasterize_linear(xy_t, vals, (self.Hc, self.Wc), out=buf)
             press[i] = buf[0]
-            np.maximum(depth, buf[1], out=depth)
+            if geometric:
+                np.maximum(depth, buf[1], out=depth)
             pressed = P > 1e-3 * max(P.max(), 1e-12)
             sum_dp += float(P[pressed].sum()) * cfg.gel_thickness_m / cfg.gel_modulus_pa
             sum_dg += float(dg[pressed].sum())
@@ -577,21 +587,23 @@ class GelSightRenderer:
         """Tangential traction (2, Hc, Wc) on the gel, Pa: each patch's net tangential force
         and torsion spread in proportion to its pressure, then limited by mu p."""
         tau = np.zeros((2, self.Hc, self.Wc), np.float32)
-        X, Y = self.xc[None, :], self.yc[:, None]
         for i, c in enumerate(contacts):
             p = press[i]
-            P = float(p.sum()) * self.area_c
+            # Pressure centroid and polar moment from the row / column marginals (exact).
+            p_cols, p_rows = p.sum(axis=0, dtype=np.float64), p.sum(axis=1, dtype=np.float64)
+            P = float(p_cols.sum()) * self.area_c
             if P <= 0:
                 continue
             t_So, f = c.F_So_S[:3], c.F_So_S[3:]
-            cx = float((p * X).sum()) * self.area_c / P
-            cy = float((p * Y).sum()) * self.area_c / P
+            cx = float(p_cols @ self.xc) * self.area_c / P
+            cy = float(p_rows @ self.yc) * self.area_c / P
             m_c = t_So[2] - (cx * f[1] - cy * f[0])  # torsion about the normal at the centroid
-            rx, ry = X - cx, Y - cy
-            J = float((p * (rx * rx + ry * ry)).sum()) * self.area_c
+            rx, ry = self.xc - cx, self.yc - cy
+            J = float(p_cols @ (rx * rx) + p_rows @ (ry * ry)) * self.area_c
             kt = m_c / J if J > 0 else 0.0
-            tau[0] += p * np.float32(f[0] / P) - (p * np.float32(kt)) * ry.astype(np.float32)
-            tau[1] += p * np.float32(f[1] / P) + (p * np.float32(kt)) * rx.astype(np.float32)
+            pk = p * np.float32(kt)
+            tau[0] += p * np.float32(f[0] / P) - pk * ry.astype(np.float32)[:, None]
+            tau[1] += p * np.float32(f[1] / P) + pk * rx.astype(np.float32)[None, :]
         mu = self.config.friction_coefficient
         mag = np.sqrt(tau[0] ** 2 + tau[1] ** 2)
         lim = mu * p_tot
@@ -605,9 +617,11 @@ class GelSightRenderer:
         """Upsamples the shading change, adds the background, draws the
         markers at their displaced positions and adds the noise (whole image: measured faster
         than recomputing only a region of interest at these sizes)."""
-        up = (lambda a: a) if self.s == 1 else (
-            lambda a: cv2.resize(a, (self.W, self.H), interpolation=cv2.INTER_LINEAR))
-        img16 = cv2.add(self._bg16, up(d16))
+        if self.s == 1:
+            img16 = cv2.add(self._bg16, d16)
+        else:
+            img16 = cv2.resize(d16, (self.W, self.H), interpolation=cv2.INTER_LINEAR)
+            cv2.add(img16, self._bg16, dst=img16)
         self._stamp_markers(img16, self._marker_px(markers))
         return self._compose(img16, self._noise_window(sample_index))
 

@@ -159,6 +159,28 @@ def _hash(seed: int, block: int, stream: int) -> int:
 
 # ----------------------------------------------------------------------------- modal bank
 
+#: contact times from this long [s] up (soft materials: rubber, sponge, fabric, plush; >= 44
+#: samples) spread impulses and force steps over the half-sine force pulse itself, so a soft
+#: contact's sound rises over ~tau / 2; shorter pulses (hard materials, <= 7 samples) are a
+#: delta weighted by the pulse-spectrum envelope S, which is the same to within ~0.15 ms.
+PULSE_MIN_CONTACT_TIME = 1e-3
+
+
+def contact_pulse(contact_time_s: float, sample_rate: float) -> np.ndarray:
+    """Unit-area samples of a half-sine force pulse lasting ``contact_time_s``.
+
+    ``p[j]`` is the integral of ``(pi / (2 tau)) sin(pi t / tau)`` over sample j's interval
+    ``[j, j + 1) / fs``, j = 0..ceil(tau fs) - 1, so ``sum(p) = 1`` exactly and a force
+    ``J * p`` delivers the impulse J.
+    """
+    x = float(contact_time_s) * float(sample_rate)  # pulse length in samples
+    if not x > 0.0:
+        raise ValueError(f"contact_time_s * sample_rate must be > 0, got {x!r}")
+    edges = np.minimum(np.arange(math.ceil(x) + 1, dtype=float), x)
+    c = np.cos(np.pi * edges / x)
+    return 0.5 * (c[:-1] - c[1:])
+
+
 class ModalBank:
     """Constant tables of the resonator bank for a list of materials at one block size.
 
@@ -173,12 +195,18 @@ class ModalBank:
     * ``"step"``: a step dF [N] of the contact force, rising over ~tau: its ringing part equals
       an impulse dF / (2 pi f_k), weight ``a_k S(f_k tau) / (2 pi f_k)`` (a piezo is AC
       coupled: the static deflection is not sound);
-    * ``"scr"``: dense force noise [N s per sample] (scraping), weight ``a_k``.
+    * ``"scr"``: dense force noise [N s per sample] (scraping), weight ``a_k``;
+    * ``"pulse_imp"`` / ``"pulse_step"``: weights ``a_k`` / ``a_k / (2 pi f_k)`` without
+      ``S``, for inputs already shaped by the contact pulse (``pulse_input``): the pulse's own
+      spectrum does the low-pass that ``S`` approximates, and its duration the slow rise.
+
+    ``pulses[m]`` is the material's ``contact_pulse`` if its contact time is at least
+    ``PULSE_MIN_CONTACT_TIME``, else None (its events are deltas of kind imp/step).
 
     ``step`` advances one block; it is a pure function of its arguments.
     """
 
-    KINDS = ("imp", "step", "scr")
+    KINDS = ("imp", "step", "scr", "pulse_imp", "pulse_step")
 
     def __init__(self, materials: Sequence[AcousticMaterial], sample_rate: float,
                  block_size: int):
@@ -186,7 +214,8 @@ class ModalBank:
         self.sample_rate = float(sample_rate)
         N = self.block_size = int(block_size)
         ts = 1.0 / self.sample_rate
-        freqs, etas, w_imp, w_step, w_scr, slices = [], [], [], [], [], []
+        freqs, etas, slices = [], [], []
+        w = {k: [] for k in self.KINDS}
         for mat in self.materials:
             start = len(freqs)
             for f, eta, a in zip(mat.frequencies_hz, mat.loss_factors, mat.gains, strict=True):
@@ -195,11 +224,16 @@ class ModalBank:
                 shaped = a * impulse_spectrum_envelope(f, mat.contact_time_s)
                 freqs.append(f)
                 etas.append(eta)
-                w_imp.append(shaped)
-                w_step.append(shaped / (2.0 * np.pi * f))
-                w_scr.append(a)
+                w["imp"].append(shaped)
+                w["step"].append(shaped / (2.0 * np.pi * f))
+                w["scr"].append(a)
+                w["pulse_imp"].append(a)
+                w["pulse_step"].append(a / (2.0 * np.pi * f))
             slices.append(slice(start, len(freqs)))
         self.slices = slices
+        self.pulses = [contact_pulse(m.contact_time_s, self.sample_rate)
+                       if m.contact_time_s >= PULSE_MIN_CONTACT_TIME else None
+                       for m in self.materials]
         self.num_modes = K = len(freqs)
         f = np.array(freqs, dtype=float)
         eta = np.array(etas, dtype=float)
@@ -216,8 +250,7 @@ class ModalBank:
         # can switch to multithreading at this size and then stall on a busy machine)
         self.Q_re = np.ascontiguousarray(self.Q.real)
         self.Q_im = np.ascontiguousarray(self.Q.imag)
-        self.w = {"imp": np.array(w_imp, dtype=float), "step": np.array(w_step, dtype=float),
-                  "scr": np.array(w_scr, dtype=float)}
+        self.w = {k: np.array(v, dtype=float) for k, v in w.items()}
         imag = powers[:N].imag  # (N, K): Im(p^j), j = 0..N-1
         self.nfft = 1 << int(math.ceil(math.log2(2 * N - 1))) if N > 1 else 2
         self.kernels = {}  # (material index, kind) -> (N,) time kernel
@@ -227,13 +260,57 @@ class ModalBank:
                 h = imag[:, s] @ self.w[kind][s] if s.stop > s.start else np.zeros(N)
                 self.kernels[(m, kind)] = h
                 self.kernel_fft[(m, kind)] = np.fft.rfft(h, self.nfft)
+        self._noise_response = {}
+
+    def pulse_input(self, m: int, events: Sequence[tuple[int, float]],
+                    pending: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """Per-sample input of this block for events spread over material m's contact pulse.
+
+        Args:
+            m: material index (``pulses[m]`` must not be None).
+            events: [(sample offset n0, value), ...]: a pulse ``value * pulses[m]`` starts at
+                each n0 (value J [N s] for "pulse_imp", dF [N] for "pulse_step").
+            pending: the tail of earlier pulses running into this block (len(pulse) - 1
+                samples, aligned at sample 0), or None.
+        Returns:
+            (u (N,) the input of this block (a dense input), new pending tail).
+        """
+        p = self.pulses[m]
+        L, N = len(p), self.block_size
+        u = np.zeros(N + L - 1)
+        if pending is not None:
+            u[: L - 1] += pending
+        for n0, value in events:
+            u[n0 : n0 + L] += value * p
+        return u[:N], u[N:]
+
+    def noise_response(self, m: int, kind: str = "scr") -> tuple[np.ndarray, np.ndarray]:
+        """(Y0, Y1): zero-state block responses of material m to each noise-table segment.
+
+        ``Y0[j]`` is the output over the block of the input ``seg_j`` (``Y1[j]``: of
+        ``ramp * seg_j``) through the modes of (m, kind); computed once per material on first
+        use (one batched FFT convolution), so a scraping contact then costs two scaled vector
+        additions per block instead of spectra and an inverse FFT.
+        """
+        key = (m, kind)
+        out = self._noise_response.get(key)
+        if out is None:
+            N, nfft = self.block_size, self.nfft
+            f0, f1 = self.noise_fft
+            k = self.kernel_fft[key]
+            out = (np.ascontiguousarray(np.fft.irfft(f0 * k, nfft)[:, :N]),
+                   np.ascontiguousarray(np.fft.irfft(f1 * k, nfft)[:, :N]))
+            for a in out:
+                a.setflags(write=False)
+            self._noise_response[key] = out
+        return out
 
     def set_noise_table(self, table: np.ndarray) -> None:
         """Pre-transform the block-aligned segments of a noise table for ``noise`` inputs.
 
         Segment j is ``table[j N : (j + 1) N]``; its spectrum and its projection on the mode
         states (and those of ``ramp * segment``, ramp = (n + 1) / N) are stored, so a scraping
-        channel costs no FFT and no matrix product per block.
+        channel costs no FFT and no matrix product per block (``noise_response``).
         """
         N, nfft = self.block_size, self.nfft
         segs = np.asarray(table, dtype=float)[: (len(table) // N) * N].reshape(-1, N)
@@ -241,6 +318,7 @@ class ModalBank:
         self.noise_segments = segs
         self.noise_fft = (np.fft.rfft(segs, nfft), np.fft.rfft(segs * ramp, nfft))
         self.noise_proj = (segs @ self.Q.T, (segs * ramp) @ self.Q.T)  # (S, K) complex
+        self._noise_response = {}
 
     def step(self, z: np.ndarray, events: Mapping[tuple[int, str], list[tuple[int, float]]],
              dense: Mapping[tuple[int, str], np.ndarray],
@@ -252,42 +330,42 @@ class ModalBank:
             z: complex mode states at the end of the previous block.
             events: {(material index, kind): [(sample offset n0, value), ...]}, value J [N s]
                 for "imp", dF [N] for "step".
-            dense: {(material index, kind): (N,) per-sample input}, e.g. force * (1 / fs).
+            dense: {(material index, kind): (N,) per-sample input}, e.g. force * (1 / fs), or
+                a ``pulse_input`` for the kinds "pulse_imp" / "pulse_step".
             noise: {(material index, kind): [(segment j, c0, c1), ...]}: the input
                 ``c0 * seg_j + c1 * ramp * seg_j`` (needs ``set_noise_table``).
         """
         N, nfft = self.block_size, self.nfft
         if z.any():  # free ringing of the previous state, then advance it by one block
-            y = self.P_im @ z.real + self.P_re @ z.imag
+            y = self.P_im @ z.real
+            y += self.P_re @ z.imag
             z = z * self.pN
         else:
             y = np.zeros(N)
             z = z.copy()
-        spec = None  # accumulated output spectrum of dense and noise inputs
         if dense:
+            spec = None  # accumulated output spectrum of the dense inputs
             for (m, kind), u in dense.items():
                 term = np.fft.rfft(u, nfft) * self.kernel_fft[(m, kind)]
                 spec = term if spec is None else spec + term
                 s = self.slices[m]
                 z[s] += self.w[kind][s] * ((self.Q_re[s] @ u) + 1j * (self.Q_im[s] @ u))
+            y += np.fft.irfft(spec, nfft)[:N]
         if noise:
-            f0, f1 = self.noise_fft
             q0, q1 = self.noise_proj
             for (m, kind), items in noise.items():
                 s = self.slices[m]
-                u_f, u_q = 0.0, 0.0
+                if s.stop == s.start:
+                    continue
+                Y0, Y1 = self.noise_response(m, kind)
+                u_q = 0.0
                 for j, c0, c1 in items:
+                    y += c0 * Y0[j]
+                    u_q = u_q + c0 * q0[j, s]
                     if c1:
-                        u_f = u_f + (c0 * f0[j] + c1 * f1[j])
-                        u_q = u_q + (c0 * q0[j, s] + c1 * q1[j, s])
-                    else:
-                        u_f = u_f + c0 * f0[j]
-                        u_q = u_q + c0 * q0[j, s]
-                term = u_f * self.kernel_fft[(m, kind)]
-                spec = term if spec is None else spec + term
+                        y += c1 * Y1[j]
+                        u_q = u_q + c1 * q1[j, s]
                 z[s] += self.w[kind][s] * u_q
-        if spec is not None:
-            y += np.fft.irfft(spec, nfft)[:N]
         for (m, kind), evs in events.items():
             s = self.slices[m]
             if s.stop == s.start:
@@ -298,8 +376,10 @@ class ModalBank:
             for n0, value in evs:
                 y[n0:] += value * h[: N - n0]
                 z[s] += (w * value) * Qs[:, n0]
-        if z.size and np.max(np.abs(z)) < _FLUSH:  # rung out: exact silence from here on
-            z[:] = 0.0
+        if z.size:  # rung out: exact silence from here on
+            a = np.abs(z)
+            if a.max() < _FLUSH:
+                z[:] = 0.0
         return y, z
 
 
