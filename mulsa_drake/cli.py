@@ -121,6 +121,27 @@ def _add_dataset_parser(sub) -> None:
     view.add_argument("--wav", type=_out_path, default=None, metavar="OUT.wav", help="export the audio")
 
 
+def _add_train_parser(sub) -> None:
+    tr = sub.add_parser(
+        "train", help="train a fusion policy (MulSA, baselines, ablations) on a dataset",
+        description="Behaviour cloning on recorded demonstrations: AdamW, cosine schedule, early stopping "
+                    "on validation accuracy; per-epoch metrics CSV and plot; atomic checkpoints "
+                    "(safetensors + JSON) every epoch.",
+    )
+    tr.add_argument("--data", type=Path, required=True, help="dataset folder (from mulsa collect)")
+    tr.add_argument("--method", default="mulsa", help="mulsa | direct_concat | du_lstm (default mulsa)")
+    tr.add_argument("--modalities", default="vat", help="letters of v (vision), a (audio), t (touch); default vat")
+    tr.add_argument("--out", type=Path, required=True, help="run folder for checkpoints and metrics")
+    tr.add_argument("--task", choices=["packing", "pouring"], default=None,
+                    help="refuse a dataset of another task")
+    tr.add_argument("--quick", action="store_true", help="small images and features, few epochs (minutes on a CPU)")
+    tr.add_argument("--epochs", type=_positive_int, default=None, help="override the number of epochs")
+    tr.add_argument("--device", default="auto", help="auto | cpu | cuda (default auto)")
+    tr.add_argument("--seed", type=_seed, default=0)
+    tr.add_argument("--resume", action="store_true", help="continue a killed run from its last checkpoint")
+    tr.add_argument("--overwrite", action="store_true", help="start over in an existing run folder")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="mulsa",
@@ -130,6 +151,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run_parser(sub)
     _add_collect_parser(sub)
     _add_dataset_parser(sub)
+    _add_train_parser(sub)
     return parser
 
 
@@ -242,7 +264,27 @@ def cmd_dataset(args) -> int:
     return 0
 
 
-COMMANDS = {"run": cmd_run, "collect": cmd_collect, "dataset": cmd_dataset}
+def cmd_train(args) -> int:
+    from mulsa_drake.data.store import DatasetError
+    from mulsa_drake.data.training import load_training_episodes
+    from mulsa_drake.learning.train import make_train_config, train_from_args
+
+    try:
+        cfg = make_train_config(args.method, args.modalities, quick=args.quick)
+        episodes = load_training_episodes(args.data, task=args.task, camera_wh=cfg.window.camera_resize_wh,
+                                          tactile_wh=cfg.window.tactile_resize_wh)
+        result = train_from_args(args.method, args.modalities, episodes, args.out, quick=args.quick,
+                                 device=args.device, resume=args.resume, seed=args.seed, epochs=args.epochs,
+                                 overwrite=args.overwrite)
+    except (DatasetError, ValueError, FileExistsError) as e:
+        raise CliError(str(e)) from None
+    print(f"trained {args.method} ({args.modalities}) on {len(episodes)} episodes: {result.epochs_run} epochs, "
+          f"best validation accuracy {result.best_metric:.3f} at epoch {result.best_epoch}"
+          f"{' (stopped early)' if result.stopped_early else ''}; checkpoint {result.best_checkpoint}")
+    return 0
+
+
+COMMANDS = {"run": cmd_run, "collect": cmd_collect, "dataset": cmd_dataset, "train": cmd_train}
 
 
 def main(argv: list[str] | None = None) -> int:

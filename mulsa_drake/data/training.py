@@ -1,0 +1,66 @@
+"""From the on-disk dataset to the learning code's in-memory :class:`Episode` objects."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from mulsa_drake.data.store import Dataset, DatasetError
+from mulsa_drake.learning.episode import Episode
+
+
+def _ee_pose6(tcp_pose7: np.ndarray) -> np.ndarray:
+    """(K, 7) xyz + quaternion wxyz -> (K, 6) xyz + roll-pitch-yaw (the auxiliary pose target)."""
+    from pydrake.common.eigen_geometry import Quaternion
+    from pydrake.math import RollPitchYaw
+
+    out = np.zeros((len(tcp_pose7), 6))
+    for i, p in enumerate(tcp_pose7):
+        q = np.asarray(p[3:], float)
+        out[i, :3] = p[:3]
+        out[i, 3:] = RollPitchYaw(Quaternion(q / np.linalg.norm(q))).vector()
+    return out
+
+
+def load_training_episodes(path: str | Path, *, task: str | None = None, camera_wh=None, tactile_wh=None,
+                           include_failed: bool = False) -> list[Episode]:
+    """Reads a dataset's episodes as ``Episode`` objects for training.
+
+    ``camera_wh``/``tactile_wh`` resize frames on load with the loader's own resize
+    (the loader's later resize to the same size is then the identity), which keeps
+    memory small. Raises DatasetError for a missing, empty or other-task dataset.
+    """
+    from mulsa_drake.learning.preprocess import resize_frames
+
+    ds = Dataset.open(path)
+    if task is not None and ds.task != task:
+        raise DatasetError(f"dataset {str(path)!r} holds task {ds.task!r}, not {task!r}")
+    episodes = []
+    for rec in ds.episodes():
+        if not include_failed and not rec.attrs.get("success", False):
+            continue
+        g = rec.group()
+        needed = ("observation.images.camera", "observation.images.tactile_left", "observation.audio", "action")
+        missing = [k for k in needed if k not in g]
+        if missing:
+            raise DatasetError(f"episode {rec.episode_id} lacks {missing}: record with the camera, GelSight "
+                               "and microphone enabled to train on it")
+        cam = g["observation.images.camera"][...]
+        left, right = g["observation.images.tactile_left"][...], g["observation.images.tactile_right"][...]
+        if camera_wh is not None:
+            cam = resize_frames(cam, tuple(camera_wh))
+        if tactile_wh is not None:
+            left, right = resize_frames(left, tuple(tactile_wh)), resize_frames(right, tuple(tactile_wh))
+        rate = int((rec.attrs.get("rates") or {}).get("audio_hz") or 44100)
+        episodes.append(Episode(
+            task=ds.task, condition=rec.attrs["condition"], episode_id=rec.episode_id,
+            camera_times=g["observation.images.camera.timestamp"][...], camera=cam,
+            tactile_times=g["observation.images.tactile.timestamp"][...], tactile_left=left, tactile_right=right,
+            audio=g["observation.audio"][...].astype(np.float32), audio_rate=rate,
+            action_times=g["action.timestamp"][...], action=g["action"][...].astype(np.int8),
+            proprio={"ee_pose": _ee_pose6(g["observation.state.tcp_pose"][...])},
+        ))
+    if not episodes:
+        raise DatasetError(f"dataset {str(path)!r} has no successful episodes to train on")
+    return episodes
