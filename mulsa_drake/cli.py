@@ -142,6 +142,25 @@ def _add_train_parser(sub) -> None:
     tr.add_argument("--overwrite", action="store_true", help="start over in an existing run folder")
 
 
+def _add_teleop_parser(sub) -> None:
+    tp = sub.add_parser(
+        "teleop", help="record demonstrations by keyboard in Meshcat, like the paper's humans",
+        description="Drive the Panda with the keyboard in the Meshcat page (W/S A/D Q/E; pouring A/D and "
+                    "Q/E; Space pauses, Enter ends and saves, Escape ends and discards). Episodes are "
+                    "recorded in the same format as the expert's.",
+    )
+    tasks = tp.add_subparsers(dest="task", metavar="TASK", required=True)
+    pk = tasks.add_parser("packing", help="teleoperate dense packing")
+    pk.add_argument("--base", default="hard_slanted", choices=g.PACKING_BASES)
+    po = tasks.add_parser("pouring", help="teleoperate pouring")
+    po.add_argument("--initial-mass", type=float, default=60.0, help="grams of beads in the held cup")
+    for p in (pk, po):
+        p.add_argument("--out", type=Path, required=True, help="dataset folder (created or appended to)")
+        p.add_argument("--episodes", type=_positive_int, default=1, help="episodes to record (default 1)")
+        p.add_argument("--seed", type=_seed, default=None, help="start-pose seed (default: the next unused)")
+        p.add_argument("--scenario", type=Path, default=None, help="scenario YAML (see diagrams/)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="mulsa",
@@ -152,6 +171,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_collect_parser(sub)
     _add_dataset_parser(sub)
     _add_train_parser(sub)
+    _add_teleop_parser(sub)
     return parser
 
 
@@ -284,7 +304,32 @@ def cmd_train(args) -> int:
     return 0
 
 
-COMMANDS = {"run": cmd_run, "collect": cmd_collect, "dataset": cmd_dataset, "train": cmd_train}
+def cmd_teleop(args) -> int:
+    from mulsa_drake.config import ConfigError, Scenario, load_scenario
+    from mulsa_drake.data.store import Dataset, DatasetError
+    from mulsa_drake.teleop import teleop_episode
+
+    try:
+        sc = load_scenario(args.scenario) if args.scenario else Scenario()
+        sc.task = args.task
+        if args.task == "packing":
+            sc.packing.base = args.base
+        else:
+            sc.pouring.initial_mass_g = args.initial_mass
+        sc.validate()
+        ds = Dataset.create_or_open(args.out, sc.task, {"created_by": "mulsa teleop"})
+        seed = args.seed if args.seed is not None else len(ds.episode_ids()) + len(ds.failed())
+        for i in range(args.episodes):
+            outcome, saved = teleop_episode(sc, seed + i, args.out, log=lambda m: print(m, file=sys.stderr))
+            verdict = f"saved as {saved}" if saved else "discarded"
+            print(f"episode {i + 1}/{args.episodes}: {outcome.reason}; {verdict}")
+    except (ConfigError, DatasetError, ValueError) as e:
+        raise CliError(str(e)) from None
+    return 0
+
+
+COMMANDS = {"run": cmd_run, "collect": cmd_collect, "dataset": cmd_dataset, "train": cmd_train,
+            "teleop": cmd_teleop}
 
 
 def main(argv: list[str] | None = None) -> int:
