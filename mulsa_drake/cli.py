@@ -140,6 +140,7 @@ def _add_train_parser(sub) -> None:
     tr.add_argument("--seed", type=_seed, default=0)
     tr.add_argument("--resume", action="store_true", help="continue a killed run from its last checkpoint")
     tr.add_argument("--overwrite", action="store_true", help="start over in an existing run folder")
+    tr.add_argument("--include-failed", action="store_true", help="also train on episodes whose task failed")
 
 
 def _add_teleop_parser(sub) -> None:
@@ -292,7 +293,8 @@ def cmd_train(args) -> int:
     try:
         cfg = make_train_config(args.method, args.modalities, quick=args.quick)
         episodes = load_training_episodes(args.data, task=args.task, camera_wh=cfg.window.camera_resize_wh,
-                                          tactile_wh=cfg.window.tactile_resize_wh)
+                                          tactile_wh=cfg.window.tactile_resize_wh,
+                                          include_failed=args.include_failed)
         result = train_from_args(args.method, args.modalities, episodes, args.out, quick=args.quick,
                                  device=args.device, resume=args.resume, seed=args.seed, epochs=args.epochs,
                                  overwrite=args.overwrite)
