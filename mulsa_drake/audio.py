@@ -32,9 +32,8 @@ at t = 0), output length ``ceil(L * to_rate / from_rate)``.
 
 from __future__ import annotations
 
+import io
 import math
-import os
-import tempfile
 import wave
 from functools import lru_cache
 from pathlib import Path
@@ -42,7 +41,7 @@ from typing import Any
 
 import numpy as np
 
-from mulsa_drake.io import set_default_mode
+from mulsa_drake.io import write_bytes_atomic
 
 __all__ = [
     "hz_to_mel",
@@ -446,22 +445,13 @@ def write_wav(path, audio, rate: int) -> Path:
     else:
         xf = np.nan_to_num(x.astype(np.float64), nan=0.0)
         pcm = np.round(np.clip(xf, -1.0, 1.0) * 32767.0).astype(np.int16)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        set_default_mode(tmp)
-        with os.fdopen(fd, "wb") as f, wave.open(f, "wb") as w:
-            w.setnchannels(pcm.shape[1])
-            w.setsampwidth(2)
-            w.setframerate(int(rate))
-            w.writeframes(np.ascontiguousarray(pcm.astype("<i2")).tobytes())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    buffer = io.BytesIO()
+    with wave.open(buffer, "wb") as w:
+        w.setnchannels(pcm.shape[1])
+        w.setsampwidth(2)
+        w.setframerate(int(rate))
+        w.writeframes(np.ascontiguousarray(pcm.astype("<i2")).tobytes())
+    return write_bytes_atomic(path, buffer.getvalue())
 
 
 def read_wav(path) -> tuple[np.ndarray, int]:

@@ -20,14 +20,23 @@ class CliError(Exception):
     """A user error: printed as one line, exit status 2."""
 
 
-def _seed(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"seed must be a non-negative integer, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"seed must be a non-negative integer, got {value}")
-    return value
+def _int_at_least(minimum: int, what: str):
+    """An argparse type: an integer >= minimum, with a message naming the bad value."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{what}, got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"{what}, got {value}")
+        return value
+
+    return parse
+
+
+_seed = _int_at_least(0, "seed must be a non-negative integer")
+_positive_int = _int_at_least(1, "expected a positive integer")
 
 
 def _out_path(text: str) -> Path:
@@ -66,16 +75,6 @@ def _add_run_parser(sub) -> None:
     pk.add_argument("--spectrogram", type=_out_path, default=None, metavar="OUT.png",
                     help="plot the log-mel spectrogram of the episode's sound (time axis in s)")
     pk.add_argument("--json", action="store_true", help="print exactly one JSON object with the outcome")
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
-    return value
 
 
 def _add_collect_parser(sub) -> None:

@@ -10,6 +10,17 @@ import pytest
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
+@pytest.fixture(autouse=True, scope="session")
+def _torch_one_thread():
+    """Tests use small tensors and run two at a time (pytest -n 2): one torch thread each."""
+    import torch
+
+    prev = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(prev)
+
+
 @pytest.fixture(scope="session")
 def packing_scenario_factory():
     from mulsa_drake.config import Scenario

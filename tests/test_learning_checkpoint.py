@@ -15,15 +15,6 @@ from mulsa_drake.learning.models import build_model
 from mulsa_drake.learning.testing import tiny_episodes, tiny_model_config, tiny_window
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny tensors: one thread is as fast and robust to other processes on the cores."""
-    prev = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(prev)
-
-
 @pytest.fixture(scope="module")
 def trained_like():
     """A model with non-trivial weights, BN statistics and normalisation."""

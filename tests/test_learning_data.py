@@ -23,15 +23,6 @@ from mulsa_drake.learning.episode import (
 from mulsa_drake.learning.testing import tiny_episodes, tiny_window
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny tensors: one thread is as fast and robust to other processes on the cores."""
-    prev = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(prev)
-
-
 def indexed_episode(duration_s=4.0, task="packing"):
     """Camera 30 Hz and tactile 15 Hz whose frame i has every pixel = i; 16 kHz ramp audio."""
     ct = np.arange(int(duration_s * 30) + 1) / 30

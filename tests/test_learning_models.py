@@ -15,15 +15,6 @@ from mulsa_drake.learning.models import (
 )
 from mulsa_drake.learning.testing import tiny_episodes, tiny_model_config, tiny_window
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny tensors: one thread is as fast and robust to other processes on the cores."""
-    prev = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(prev)
-
 RESNET18_NO_FC = 11_689_512 - (512 * 1000 + 1000)  # torchvision resnet18 minus its fc
 CHANNELS = {"v": 3, "a": 1, "t": 6}
 

@@ -12,15 +12,6 @@ from mulsa_drake.learning.testing import tiny_episodes, tiny_train_config
 from mulsa_drake.learning.train import make_train_config, resolve_device, train, train_from_args
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny tensors: one thread is as fast and robust to other processes on the cores."""
-    prev = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(prev)
-
-
 def two_condition_episodes(duration_s=2.0):
     conds = ["hard_slanted", "hard_slanted", "soft_slanted", "soft_slanted"]
     return [synthetic_episode("packing", i, duration_s, camera_wh=(40, 30), tactile_wh=(40, 30),
