@@ -5,7 +5,8 @@
 Prints two tables. Real-time factor = simulated seconds per wall-clock second of
 one expert episode (same base and seed for every row, measured side by side in
 this run, one process, one core): physics + control only, then with the RGB
-camera at 10 Hz and at 60 Hz. Then the expert's success rate over N seeds per base.
+camera at 10 Hz and at 60 Hz, then with every sensor. Then the expert's success
+rate over N seeds per base (physics only: the expert does not use the sensors).
 """
 
 from __future__ import annotations
@@ -23,12 +24,13 @@ from mulsa_drake.station import build_station  # noqa: E402
 from mulsa_drake.tasks.common import EpisodeLoop  # noqa: E402
 
 
-def _scenario(base: str, camera_fps: float | None) -> Scenario:
+def _scenario(base: str, camera_fps: float | None, touch_and_sound: bool = False) -> Scenario:
     sc = Scenario()
     sc.packing.base = base
     sc.camera.enabled = camera_fps is not None
     if camera_fps is not None:
         sc.camera.fps = camera_fps
+    sc.gelsight.enabled = sc.microphone.enabled = touch_and_sound
     return sc.validate()
 
 
@@ -39,8 +41,10 @@ def _loop(sc: Scenario) -> EpisodeLoop:
 
 def realtime_table(base: str, seed: int) -> list[tuple[str, float, float, float]]:
     rows = []
-    for label, fps in (("physics only", None), ("camera 10 Hz", 10.0), ("camera 60 Hz", 60.0)):
-        loop = _loop(_scenario(base, fps))
+    for label, fps, sensors in (("physics + control only", None, False), ("camera 10 Hz", 10.0, False),
+                                ("camera 60 Hz", 60.0, False),
+                                ("all sensors (camera 10 Hz, 2 GelSight 30 Hz, microphone)", 10.0, True)):
+        loop = _loop(_scenario(base, fps, sensors))
         t0 = time.perf_counter()
         out = loop.run(seed)
         wall = time.perf_counter() - t0
