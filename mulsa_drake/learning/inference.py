@@ -68,8 +68,22 @@ class ObservationPreprocessor:
         img = img[y0:y0 + w.tactile_crop_wh[1], x0:x0 + w.tactile_crop_wh[0]]
         return torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1).float().div_(255.0)
 
-    def audio(self, buffer: np.ndarray, rate: int, start_sample: int = 0) -> torch.Tensor:
+    @property
+    def tactile_reference(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The (left, right) resized first tactile frames of the episode (None before any)."""
+        return self._first
+
+    @tactile_reference.setter
+    def tactile_reference(self, value: tuple[np.ndarray, np.ndarray] | None) -> None:
+        self._first = value
+
+    def audio(self, buffer: np.ndarray, rate: int, start_sample: int = 0,
+              end_sample: int | None = None) -> torch.Tensor:
         """Log-mel (1, 64, 50) of the 0.5 s ending at the end of ``buffer``.
+
+        ``end_sample`` (absolute index): end the window there instead; the samples of
+        ``buffer`` after it are seen by the resampler only, as the loader's whole-episode
+        resampling sees them (with >= ~2 ms of them the result matches the loader).
 
         ``buffer`` holds the microphone samples at ``rate`` from absolute sample
         ``start_sample`` of the episode (0: the whole recording so far). Only the needed tail
@@ -85,13 +99,17 @@ class ObservationPreprocessor:
         up, down = to // g, rate // g
         margin = 2 * 64 * max(1, math.ceil(rate / to)) + 8  # > the resampler's filter support
         need_in = math.ceil(w.audio_segment_samples * rate / to) + margin
-        s = max(0, len(x) - need_in)
+        n_end = len(x) if end_sample is None else int(end_sample) - start_sample
+        if not 0 <= n_end <= len(x):
+            raise ValueError(f"end_sample {end_sample} outside the buffer's samples "
+                             f"[{start_sample}, {start_sample + len(x)}]")
+        s = max(0, n_end - need_in)
         abs_s = start_sample + s
         abs_s -= abs_s % down  # align with the full-episode output grid
         s = max(0, abs_s - start_sample)
         abs_s = start_sample + s
         y = self._resample(x[s:], rate, to) if rate != to else x[s:]
-        t_end = (start_sample + len(x)) / rate
+        t_end = (start_sample + n_end) / rate
         end = int(round(t_end * to)) - (abs_s * up) // down  # local output index of t_end
         seg = preprocess.audio_segments(np.asarray(y, np.float32), np.array([end]),
                                         w.audio_segment_samples)
@@ -130,6 +148,14 @@ class StreamingPolicy:
         self._hist: dict[str, list[tuple[float, torch.Tensor]]] = {
             m: [] for m in self.model.config.modalities}
         self.encoder_calls = 0
+
+    def get_history(self) -> dict[str, list[tuple[float, torch.Tensor]]]:
+        """The per-modality history [(t, tensor)] (a copy of the lists; tensors shared)."""
+        return {m: list(h) for m, h in self._hist.items()}
+
+    def set_history(self, history: Mapping[str, list]) -> None:
+        """Continue from a history of :meth:`get_history` (e.g. kept in a Drake Context)."""
+        self._hist = {m: list(history.get(m, ())) for m in self.model.config.modalities}
 
     def _pick(self, hist: list[tuple[float, torch.Tensor]], t: float) -> list[int]:
         times = np.array([h[0] for h in hist])
