@@ -1,6 +1,7 @@
 """The ``mulsa`` command line: a thin layer over the library.
 
     mulsa run packing --base hard_slanted --seed 3 [--meshcat] [--replay out.html] [--json]
+    mulsa run pouring --initial-mass 100 --seed 2 [--test-trial] [--audio out.wav] [--json]
 
 Errors in the input (unknown base, negative seed, malformed YAML) print one line
 naming the bad value and the allowed ones, and exit with status 2.
@@ -58,23 +59,34 @@ def _add_run_parser(sub) -> None:
     )
     pk.add_argument("--base", default="hard_slanted", choices=g.PRINTED_BASES + ("real_objects",),
                     help="which base (default: hard_slanted)")
-    pk.add_argument("--seed", type=_seed, default=0, help="episode seed (start pose, expert variation)")
-    pk.add_argument("--scenario", type=Path, default=None,
-                    help="scenario YAML (see diagrams/); command-line flags override it")
-    pk.add_argument("--no-camera", action="store_true", help="run without the RGB camera (faster)")
-    pk.add_argument("--meshcat", action="store_true",
-                    help="serve a live Meshcat view (open the printed URL); runs at real time")
-    pk.add_argument("--replay", type=_out_path, default=None,
-                    help="write a self-contained Meshcat HTML replay of the episode")
-    pk.add_argument("--tactile-video", type=_out_path, default=None, metavar="OUT.mp4",
-                    help="write both GelSight pads' images and pressure heat maps as a 30 fps video")
-    pk.add_argument("--tactile-png", type=_out_path, default=None, metavar="OUT.png",
-                    help="write a PNG snapshot of the pads at the strongest contact")
-    pk.add_argument("--audio", type=_out_path, default=None, metavar="OUT.wav",
-                    help="write the contact microphone's track (44.1 kHz, 16-bit WAV)")
-    pk.add_argument("--spectrogram", type=_out_path, default=None, metavar="OUT.png",
-                    help="plot the log-mel spectrogram of the episode's sound (time axis in s)")
-    pk.add_argument("--json", action="store_true", help="print exactly one JSON object with the outcome")
+    po = tasks.add_parser(
+        "pouring", help="pouring: pour 40 g of beads into the cup on the scale",
+        description="Pouring: the Panda pours 1 mm beads from the cup it holds into the cup on the scale "
+                    "and stops at the target; prints the poured mass, the error and the spill.",
+    )
+    po.add_argument("--initial-mass", type=float, default=None, metavar="G",
+                    help="grams of beads in the held cup at the start (paper: 60 or 100; default 100)")
+    po.add_argument("--target", type=float, default=None, metavar="G", help="grams to pour (default 40)")
+    po.add_argument("--test-trial", action="store_true",
+                    help="shift the fixed cup from its training position (pouring.test_shift_range)")
+    for p in (pk, po):
+        p.add_argument("--seed", type=_seed, default=0, help="episode seed (start pose, expert variation)")
+        p.add_argument("--scenario", type=Path, default=None,
+                       help="scenario YAML (see diagrams/); command-line flags override it")
+        p.add_argument("--no-camera", action="store_true", help="run without the RGB camera (faster)")
+        p.add_argument("--meshcat", action="store_true",
+                       help="serve a live Meshcat view (open the printed URL); runs at real time")
+        p.add_argument("--replay", type=_out_path, default=None,
+                       help="write a self-contained Meshcat HTML replay of the episode")
+        p.add_argument("--tactile-video", type=_out_path, default=None, metavar="OUT.mp4",
+                       help="write both GelSight pads' images and pressure heat maps as a 30 fps video")
+        p.add_argument("--tactile-png", type=_out_path, default=None, metavar="OUT.png",
+                       help="write a PNG snapshot of the pads at the strongest contact")
+        p.add_argument("--audio", type=_out_path, default=None, metavar="OUT.wav",
+                       help="write the contact microphone's track (44.1 kHz, 16-bit WAV)")
+        p.add_argument("--spectrogram", type=_out_path, default=None, metavar="OUT.png",
+                       help="plot the log-mel spectrogram of the episode's sound (time axis in s)")
+        p.add_argument("--json", action="store_true", help="print exactly one JSON object with the outcome")
 
 
 def _add_collect_parser(sub) -> None:
@@ -161,6 +173,29 @@ def _add_teleop_parser(sub) -> None:
         p.add_argument("--scenario", type=Path, default=None, help="scenario YAML (see diagrams/)")
 
 
+def _add_evaluate_parser(sub) -> None:
+    ev = sub.add_parser(
+        "evaluate", help="closed-loop trials of a trained checkpoint; the paper's result tables",
+        description="Run a trained policy closed loop from random starts (seeds disjoint from training) in "
+                    "parallel workers; write per-trial CSV/JSON, the paper's tables with 95 %% Wilson "
+                    "intervals, the Fig. 5 attention plot, and optional videos and Meshcat replays.",
+    )
+    ev.add_argument("--task", choices=["packing", "pouring"], required=True)
+    ev.add_argument("--checkpoint", type=Path, required=True, help="run folder (uses best) or checkpoint path")
+    ev.add_argument("--trials-per-base", type=int, default=10, metavar="N",
+                    help="trials per base / initial mass (default 10, as the paper)")
+    ev.add_argument("--bases", nargs="+", default=None, metavar="COND",
+                    help="packing bases (default: the four printed ones) or pouring mass_60 / mass_100")
+    ev.add_argument("--workers", type=_positive_int, default=None, help="worker processes (default: cores)")
+    ev.add_argument("--out", type=Path, default=None, help="results folder (default results/<task>_<run>)")
+    ev.add_argument("--videos", type=int, default=0, metavar="K", help="sensor videos of the first K trials")
+    ev.add_argument("--replays", type=int, default=0, metavar="K", help="Meshcat HTML replays of the first K trials")
+    ev.add_argument("--scenario", type=Path, default=None, help="scenario YAML (see diagrams/)")
+    ev.add_argument("--seed-offset", type=_seed, default=100000, help="first trial seed (default 100000)")
+    ev.add_argument("--no-cache", action="store_true", help="re-encode every window (no embedding cache)")
+    ev.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="mulsa",
@@ -172,6 +207,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_dataset_parser(sub)
     _add_train_parser(sub)
     _add_teleop_parser(sub)
+    _add_evaluate_parser(sub)
     return parser
 
 
@@ -185,12 +221,30 @@ def _load_scenario(args):
     scenario.task = args.task
     if args.task == "packing":
         scenario.packing.base = args.base
+    if args.task == "pouring":
+        if args.initial_mass is not None:
+            scenario.pouring.initial_mass_g = args.initial_mass
+        if args.target is not None:
+            scenario.pouring.target_mass_g = args.target
+        if args.test_trial:
+            scenario.pouring.test_trial = True
     if args.no_camera:
         scenario.camera.enabled = False
     try:
         return scenario.validate()
     except ConfigError as e:
         raise CliError(str(e)) from None
+
+
+def _hold_meshcat(meshcat, outcome) -> None:
+    """Keeps the live Meshcat page (and its replayable recording) up until Enter."""
+    if sys.stdin is not None and sys.stdin.isatty():
+        print(f"episode finished ({outcome.reason}); Meshcat keeps serving {meshcat.web_url()} "
+              "(replay with the Animation controls); press Enter to exit", file=sys.stderr)
+        try:
+            input()
+        except EOFError:
+            pass
 
 
 def cmd_run(args) -> int:
@@ -202,17 +256,25 @@ def cmd_run(args) -> int:
         tactile_video=args.tactile_video, tactile_png=args.tactile_png,
         audio=args.audio, spectrogram=args.spectrogram,
         log=(lambda m: print(m, file=sys.stderr)) if not args.json else None,
+        after_run=_hold_meshcat if args.meshcat else None,
     )
-    record = {
-        "task": args.task,
-        "base": scenario.packing.base,
+    record = {"task": args.task}
+    if args.task == "pouring":
+        p = scenario.pouring
+        record.update(initial_mass=p.initial_mass_g, target=p.target_mass_g, test_trial=p.test_trial,
+                      poured_g=round(float(result.info["poured_g"]), 3),
+                      error_g=round(float(result.info["error_g"]), 3),
+                      spilled_g=round(float(result.info["spilled_g"]), 3))
+    else:
+        record["base"] = scenario.packing.base
+    record.update({
         "seed": args.seed,
         "success": result.success,
         "reason": result.reason,
         "duration": round(result.wall_time, 3),
         "sim_time": round(result.sim_time, 3),
         "real_time_factor": round(result.real_time_factor, 3),
-    }
+    })
     if args.replay:
         record["replay"] = str(args.replay)
     for key in ("tactile_video", "tactile_png", "audio", "spectrogram"):
@@ -222,7 +284,11 @@ def cmd_run(args) -> int:
         print(json.dumps(record))
     else:
         status = "success" if result.success else "failure"
-        print(f"{args.task} {record['base']} seed {args.seed}: {status} ({result.reason}) "
+        if args.task == "pouring":
+            print(f"poured {record['poured_g']:.2f} g (target {record['target']:g} g, error "
+                  f"{record['error_g']:.2f} g), spilled {record['spilled_g']:.2f} g")
+        condition = record["base"] if args.task == "packing" else f"{record['initial_mass']:g} g"
+        print(f"{args.task} {condition} seed {args.seed}: {status} ({result.reason}) "
               f"after {result.sim_time:.1f} s simulated in {result.wall_time:.1f} s "
               f"(real-time factor {result.real_time_factor:.2f})")
         for what in ("replay", "tactile_video", "tactile_png", "audio", "spectrogram"):
@@ -329,8 +395,37 @@ def cmd_teleop(args) -> int:
     return 0
 
 
+def cmd_evaluate(args) -> int:
+    from mulsa_drake.config import ConfigError, Scenario, load_scenario
+    from mulsa_drake.evaluation import default_conditions, evaluate
+
+    if args.trials_per_base < 1:
+        raise CliError(f"--trials-per-base must be a positive integer, got {args.trials_per_base}")
+    if not args.checkpoint.exists() and not args.checkpoint.with_suffix(".json").is_file():
+        raise CliError(f"no checkpoint at {str(args.checkpoint)!r}")
+    try:
+        base = load_scenario(args.scenario) if args.scenario else Scenario()
+        base.task = args.task
+        conditions = list(dict.fromkeys(args.bases or default_conditions(args.task)))
+        if args.task == "packing":
+            bad = [c for c in conditions if c not in g.PACKING_BASES]
+            if bad:
+                raise CliError(f"unknown base {bad[0]!r}; allowed: {', '.join(g.PACKING_BASES)}")
+        out = args.out or Path("results") / f"{args.task}_{args.checkpoint.name}"
+        report = evaluate(args.checkpoint, base, conditions, args.trials_per_base, out, workers=args.workers,
+                          seed_offset=args.seed_offset, videos=args.videos, replays=args.replays,
+                          progress=not args.no_progress, use_cache=not args.no_cache)
+    except (ConfigError, ValueError) as e:
+        raise CliError(str(e)) from None
+    print(report.table)
+    ok = sum(r.success for r in report.trials)
+    print(f"{report.method}: {ok}/{len(report.trials)} successful trials in {report.wall_time:.0f} s; "
+          f"results in {out}")
+    return 0
+
+
 COMMANDS = {"run": cmd_run, "collect": cmd_collect, "dataset": cmd_dataset, "train": cmd_train,
-            "teleop": cmd_teleop}
+            "teleop": cmd_teleop, "evaluate": cmd_evaluate}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -17,7 +17,11 @@ def task_for(scenario: Scenario):
         from mulsa_drake.tasks.packing import PackingTask
 
         return PackingTask(scenario)
-    raise ValueError(f"unknown task {scenario.task!r}; allowed: packing")
+    if scenario.task == "pouring":
+        from mulsa_drake.tasks.pouring import PouringTask
+
+        return PouringTask(scenario)
+    raise ValueError(f"unknown task {scenario.task!r}; allowed: packing, pouring")
 
 
 def expert_for(station: Station):
@@ -26,6 +30,10 @@ def expert_for(station: Station):
         from mulsa_drake.tasks.packing import make_expert
 
         return make_expert(station)
+    if station.scenario.task == "pouring":
+        from mulsa_drake.tasks.pouring import make_expert as make_pouring_expert
+
+        return make_pouring_expert(station)
     raise ValueError(f"no expert for task {station.scenario.task!r}")
 
 
@@ -42,10 +50,12 @@ def run_expert_episode(
     scenario: Scenario, *, seed: int, meshcat: bool = False, replay: str | Path | None = None,
     tactile_video: str | Path | None = None, tactile_png: str | Path | None = None,
     audio: str | Path | None = None, spectrogram: str | Path | None = None,
-    log: Callable[[str], None] | None = None,
+    log: Callable[[str], None] | None = None, after_run: Callable | None = None,
 ) -> Outcome:
     """One scripted-expert episode; optionally live in Meshcat, saved as an HTML
-    replay, and with the GelSight pads' images written as a video / PNG snapshot."""
+    replay, and with the GelSight pads' images written as a video / PNG snapshot.
+    ``after_run(meshcat, outcome)`` is called while the Meshcat server still runs
+    (e.g. to keep the page open for replaying the recording)."""
     mc = start_meshcat() if (meshcat or replay) else None
     if mc is not None and meshcat and log:
         log(f"Meshcat is serving the live view at {mc.web_url()}")
@@ -77,8 +87,12 @@ def run_expert_episode(
     if sound is not None and spectrogram:
         files.append(sound.write_spectrogram(spectrogram, title=f"{scenario.task} {_condition(scenario)} seed {seed}"))
     outcome.info["files"] = [str(p) for p in files]
+    if after_run is not None and mc is not None:
+        after_run(mc, outcome)
     return outcome
 
 
 def _condition(scenario: Scenario) -> str:
+    if scenario.task == "pouring":
+        return f"{scenario.pouring.initial_mass_g:g} g"
     return scenario.packing.base if scenario.task == "packing" else scenario.task

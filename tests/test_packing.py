@@ -130,3 +130,22 @@ def test_help_explains_itself():
                          capture_output=True, text=True, timeout=60)
     for flag in ("--base", "--seed", "--meshcat", "--replay", "--json"):
         assert flag in out.stdout
+
+
+def test_run_packing_live_meshcat_and_html_replay(tmp_path):
+    """--meshcat serves a live view (real time) and --replay writes a self-contained page."""
+    yaml = tmp_path / "short.yaml"
+    yaml.write_text("packing:\n  time_limit: 1.5\ncamera:\n  enabled: false\n")
+    replay = tmp_path / "replay.html"
+    out = subprocess.run(
+        [sys.executable, "-m", "mulsa_drake.cli", "run", "packing", "--scenario", str(yaml), "--meshcat",
+         "--replay", str(replay), "--json"],
+        capture_output=True, text=True, timeout=300, stdin=subprocess.DEVNULL,
+    )
+    assert out.returncode == 0, out.stderr
+    record = json.loads(out.stdout)
+    assert record["reason"] == "timeout" and record["sim_time"] == pytest.approx(1.5)
+    assert record["duration"] >= 1.4  # paced at real time for the live view
+    html = replay.read_text()
+    assert html.startswith("<!DOCTYPE html>") or "<html" in html[:200]
+    assert "meshcat" in html.lower() and len(html) > 100_000
