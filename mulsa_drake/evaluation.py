@@ -1,0 +1,435 @@
+"""Closed-loop evaluation of a trained checkpoint (the paper's protocol), in parallel.
+
+``evaluate(checkpoint, base_scenario, conditions, trials_per_condition, out)`` runs
+``trials_per_condition`` trials per condition (packing base, or pouring ``mass_<g>``) from
+random starts with seeds ``seed_offset + i`` (default 100000 +: disjoint from the
+collection's seeds 0, 1, ...), in spawned worker processes (one station and policy per
+process and condition, reused across trials), and writes into ``out``:
+
+* ``trials.csv`` / ``trials.json``: condition, seed, success, reason, duration (wall s),
+  sim_time (s) (+ the task metric, e.g. pouring's ``error_g``);
+* ``results.md``: the paper's table layout (Table 1 per base + average, Table 2 the
+  real-object box; success rates with 95 % Wilson intervals), or Table 3 for pouring
+  (mean +- std |poured - 40 g| per initial mass + average);
+* ``traces/<id>.json``: per tick the policy's aggregated attention (v, a, t) and the
+  contact force on the held object;
+* ``fig5_<id>.png``: attention per modality over time for one trial (the first success,
+  else the first trial), contact onset (first |object.force_W| > 1 N) and the end marked;
+* ``videos/<id>.mp4`` (``videos`` trials, recorded with the dataset recorder into
+  ``episodes/`` and rendered by :func:`mulsa_drake.data.inspect.render_episode_video`) and
+  ``replays/<id>.html`` (``replays`` trials, Meshcat HTML): the first trials in
+  round-robin order over the conditions.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import multiprocessing as mp
+import os
+import time
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from mulsa_drake.config import Scenario, dump_scenario, load_scenario
+from mulsa_drake.io import write_text_atomic
+
+EVAL_SEED_OFFSET = 100000
+CONTACT_THRESHOLD_N = 1.0
+POURING_TARGET_G = 40.0
+TABLE1_BASES = ("hard_slanted", "soft_slanted", "back_flat", "left_flat")
+METHOD_NAMES = {"mulsa": "MulSA", "direct_concat": "Direct Concat", "du_lstm": "Du et al."}
+
+
+class EvaluationError(ValueError):
+    """Bad evaluation input (checkpoint of another task, no trials, missing task code)."""
+
+
+@dataclass
+class TrialResult:
+    condition: str
+    seed: int
+    success: bool
+    reason: str
+    duration: float  # wall-clock s
+    sim_time: float  # simulated s
+    metric: dict = field(default_factory=dict)  # task metric (pouring: poured_g, error_g)
+    files: list = field(default_factory=list)
+
+    @property
+    def trial_id(self) -> str:
+        return f"{self.condition}_s{self.seed:06d}"
+
+
+@dataclass
+class EvaluationReport:
+    out: str
+    task: str
+    method: str
+    trials: list = field(default_factory=list)
+    table: str = ""
+    files: list = field(default_factory=list)
+    wall_time: float = 0.0
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """95 % Wilson score interval of a success rate."""
+    if n <= 0:
+        return float("nan"), float("nan")
+    p = successes / n
+    den = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def method_label(meta: dict) -> str:
+    cfg = meta["model_config"]
+    name = METHOD_NAMES.get(cfg["method"], cfg["method"])
+    mods = cfg["modalities"]
+    if cfg["method"] == "mulsa" or mods != "vat":
+        name += " (" + "+".join(m.upper() for m in mods) + ")"
+    return name
+
+
+def check_task_supported(task: str) -> None:
+    """Raise EvaluationError naming what is missing when a task cannot run closed loop."""
+    if task == "packing":
+        return
+    if task != "pouring":
+        raise EvaluationError(f"unknown task {task!r}; allowed: packing, pouring")
+    import importlib.util
+
+    if importlib.util.find_spec("mulsa_drake.tasks.pouring") is None:
+        raise EvaluationError("pouring evaluation needs mulsa_drake/tasks/pouring.py (PouringTask), "
+                              "which does not exist yet")
+    from mulsa_drake import episodes, station
+
+    missing = []
+    try:
+        station._task_module("pouring")
+    except ValueError:
+        missing.append("a pouring scene in mulsa_drake.station.build_station (_task_module)")
+    sc = Scenario()
+    sc.task = "pouring"
+    try:
+        episodes.task_for(sc)
+    except Exception:  # noqa: BLE001 - any failure means episodes.task_for lacks pouring
+        missing.append("PouringTask in mulsa_drake.episodes.task_for")
+    if missing:
+        raise EvaluationError("pouring evaluation needs " + " and ".join(missing) + " (not there yet)")
+
+
+def scenario_for(base: Scenario, condition: str) -> Scenario:
+    from mulsa_drake.data.collect import scenario_for as _sf
+
+    return _sf(base, condition)
+
+
+# ------------------------------------------------------------------ one trial
+def run_trial(loop, seed: int, *, record=None, record_meshcat: bool = False):
+    """One closed-loop trial on a prebuilt EpisodeLoop: (Outcome, trace dict).
+
+    The trace holds per policy tick the tick time, the attention output of the policy (if
+    it has one) and |object.force_W| (if the station exports it). ``record``: an
+    EpisodeRecorder whose observers and tick callback are added.
+    """
+    st, pol = loop.station, loop.policy
+    d = st.diagram
+    has_force = d.HasOutputPort("object.force_W")
+    has_attention = pol.HasOutputPort("attention")
+    trace = {"time": [], "attention": [], "force": [], "attention_time": []}
+
+    def on_tick(root):
+        if record is not None:
+            record.on_tick(root)
+        trace["time"].append(root.get_time())
+        if has_force:
+            f = d.GetOutputPort("object.force_W").Eval(d.GetMyContextFromRoot(root))
+            trace["force"].append(float(np.linalg.norm(f)))
+        if has_attention:
+            pc = pol.GetMyContextFromRoot(root)
+            trace["attention"].append([float(v) for v in pol.GetOutputPort("attention").Eval(pc)])
+            trace["attention_time"].append(float(pol.memory(pc).last_tick) if hasattr(pol, "memory")
+                                           else root.get_time())
+
+    observers = record.observers() if record is not None else ()
+    outcome = loop.run(seed, on_tick=on_tick, observers=observers, record_meshcat=record_meshcat)
+    return outcome, trace
+
+
+def contact_onset(trace: dict, threshold: float = CONTACT_THRESHOLD_N) -> float | None:
+    for t, f in zip(trace.get("time", ()), trace.get("force", ()), strict=False):
+        if f > threshold:
+            return float(t)
+    return None
+
+
+def task_metric(task: str, outcome) -> dict:
+    if task != "pouring":
+        return {}
+    info = outcome.info
+    poured = info.get("poured_g")
+    if poured is None:
+        return {}
+    return {"poured_g": float(poured), "error_g": abs(float(poured) - POURING_TARGET_G)}
+
+
+# ------------------------------------------------------------------ worker side
+_LOOPS: dict = {}
+
+
+def _worker_init() -> None:
+    import logging
+
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    logging.getLogger("drake").setLevel(logging.WARNING)
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def _loop(scenario_yaml: str, checkpoint: str, policy_kw: dict, meshcat: bool):
+    key = (scenario_yaml, checkpoint, json.dumps(policy_kw, sort_keys=True), meshcat)
+    loop = _LOOPS.get(key)
+    if loop is None:
+        from mulsa_drake.episodes import start_meshcat, task_for
+        from mulsa_drake.policy_system import FusionPolicySystem
+        from mulsa_drake.station import build_station
+        from mulsa_drake.tasks.common import EpisodeLoop
+
+        sc = load_scenario(data=scenario_yaml)
+        st = build_station(sc, meshcat=start_meshcat() if meshcat else None)
+        loop = _LOOPS[key] = EpisodeLoop(st, FusionPolicySystem(checkpoint, st, **policy_kw), task_for(sc))
+    return loop
+
+
+def _run_one(scenario_yaml: str, checkpoint: str, policy_kw: dict, seed: int, out: str,
+             video: bool, replay: bool) -> dict:
+    from mulsa_drake.data.recorder import EpisodeRecorder, condition_of, episode_attrs
+
+    loop = _loop(scenario_yaml, checkpoint, policy_kw, replay)
+    sc = loop.station.scenario
+    cond = condition_of(sc)
+    tid = f"{cond}_s{seed:06d}"
+    rec = EpisodeRecorder(loop) if video else None
+    wall0 = time.perf_counter()
+    outcome, trace = run_trial(loop, seed, record=rec, record_meshcat=replay)
+    wall = time.perf_counter() - wall0
+    files = []
+    outp = Path(out)
+    if replay:
+        files.append(str(write_text_atomic(outp / "replays" / f"{tid}.html", loop.station.meshcat.StaticHtml())))
+    if rec is not None:
+        from mulsa_drake.data.inspect import render_episode_video
+        from mulsa_drake.data.store import Dataset
+
+        ds = Dataset.open(outp / "episodes")
+        attrs = episode_attrs(sc, seed, outcome, "fusion_policy")
+        attrs["checkpoint"] = checkpoint
+        ds.write_episode(tid, rec.arrays(), json.loads(json.dumps(attrs, default=_jsonable)))
+        files.append(str(render_episode_video(ds.episode(tid), outp / "videos" / f"{tid}.mp4")))
+    trace["onset"] = contact_onset(trace)
+    trace["end"] = float(outcome.sim_time)
+    trace["success"] = bool(outcome.success)
+    trace["reason"] = outcome.reason
+    write_text_atomic(outp / "traces" / f"{tid}.json", json.dumps(trace))
+    res = TrialResult(cond, seed, bool(outcome.success), outcome.reason, round(wall, 3),
+                      round(float(outcome.sim_time), 3), task_metric(sc.task, outcome), files)
+    return asdict(res)
+
+
+def _jsonable(v):
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if isinstance(v, np.generic):
+        return v.item()
+    return str(v)
+
+
+# ------------------------------------------------------------------ parent side
+def evaluate(checkpoint, base: Scenario, conditions: list[str], trials_per_condition: int, out, *,
+             workers: int | None = None, seed_offset: int = EVAL_SEED_OFFSET, videos: int = 0,
+             replays: int = 0, progress: bool = True, use_cache: bool = True,
+             alignment: str = "auto") -> EvaluationReport:
+    """Runs the evaluation and writes its files (see the module docstring)."""
+    from mulsa_drake.learning.checkpoint import read_meta
+    from mulsa_drake.policy_system import resolve_checkpoint_path
+
+    if trials_per_condition < 1:
+        raise EvaluationError(f"trials per condition must be >= 1, got {trials_per_condition}")
+    if not conditions:
+        raise EvaluationError("no conditions to evaluate")
+    if videos < 0 or replays < 0:
+        raise EvaluationError("--videos and --replays must be >= 0")
+    check_task_supported(base.task)
+    ck = resolve_checkpoint_path(checkpoint)
+    meta = read_meta(ck)
+    if meta.get("task") != base.task:
+        raise EvaluationError(f"checkpoint {str(checkpoint)!r} is a {meta.get('task')!r} policy, "
+                              f"not {base.task!r}")
+    if meta.get("window_config") is None:
+        raise EvaluationError(f"checkpoint {str(checkpoint)!r} has no window_config")
+    scenarios = {c: scenario_for(base, c) for c in conditions}
+    # Build one policy here first: a bad checkpoint / station pairing fails before any worker.
+    from mulsa_drake.learning.checkpoint import load_checkpoint
+
+    load_checkpoint(ck)
+    outp = Path(out)
+    outp.mkdir(parents=True, exist_ok=True)
+    if videos:
+        from mulsa_drake.data.store import Dataset
+
+        Dataset.create_or_open(outp / "episodes", base.task, {"created_by": "mulsa evaluate"})
+    yaml_of = {c: dump_scenario(sc) for c, sc in scenarios.items()}
+    jobs = []  # round robin over conditions: media go to the first trials of each condition
+    for i in range(trials_per_condition):
+        for c in conditions:
+            n = len(jobs)
+            jobs.append((c, seed_offset + i, n < videos, n < replays))
+    policy_kw = {"use_cache": use_cache, "alignment": alignment}
+    workers = max(1, min(workers or os.cpu_count() or 1, len(jobs)))
+    report = EvaluationReport(out=str(outp), task=base.task, method=method_label(meta))
+    t0 = time.perf_counter()
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(jobs), desc="trials", unit="trial", disable=not progress, dynamic_ncols=True)
+    results = []
+    ctx = mp.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init) as pool:
+        pending = {pool.submit(_run_one, yaml_of[c], str(ck), policy_kw, seed, str(outp), v, r): (c, seed)
+                   for c, seed, v, r in jobs}
+        while pending:
+            done, _ = wait(pending, return_when=FIRST_COMPLETED)
+            for f in done:
+                pending.pop(f)
+                res = f.result()
+                results.append(TrialResult(**res))
+                bar.update(1)
+                ok = sum(r.success for r in results)
+                bar.set_postfix_str(f"success {ok}/{len(results)}")
+    bar.close()
+    order = {c: i for i, c in enumerate(conditions)}
+    results.sort(key=lambda r: (order[r.condition], r.seed))
+    report.trials = results
+    report.wall_time = time.perf_counter() - t0
+    report.table = format_table(base.task, report.method, results, conditions)
+    report.files = write_results(outp, report, meta)
+    return report
+
+
+def write_results(outp: Path, report: EvaluationReport, meta: dict) -> list[str]:
+    rows = [asdict(r) for r in report.trials]
+    files = []
+    fields = ["condition", "seed", "success", "reason", "duration", "sim_time"]
+    extra = sorted({k for r in rows for k in r["metric"]})
+    import io
+
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(fields + extra)
+    for r in rows:
+        w.writerow([r[k] for k in fields] + [r["metric"].get(k, "") for k in extra])
+    files.append(write_text_atomic(outp / "trials.csv", buf.getvalue()))
+    summary = {"task": report.task, "method": report.method, "checkpoint_config": meta["model_config"],
+               "trials": rows, "wall_time": report.wall_time}
+    files.append(write_text_atomic(outp / "trials.json", json.dumps(summary, indent=1)))
+    files.append(write_text_atomic(outp / "results.md", report.table))
+    fig_trial = next((r for r in report.trials if r.success), report.trials[0] if report.trials else None)
+    if fig_trial is not None:
+        tr = json.loads((outp / "traces" / f"{fig_trial.trial_id}.json").read_text())
+        files.append(plot_attention(tr, outp / f"fig5_{fig_trial.trial_id}.png",
+                                    title=f"{report.method}: {fig_trial.condition} seed {fig_trial.seed} "
+                                          f"({fig_trial.reason})"))
+    return [str(f) for f in files]
+
+
+def _rate_cell(rs: list[TrialResult]) -> str:
+    if not rs:
+        return "-"
+    k, n = sum(r.success for r in rs), len(rs)
+    lo, hi = wilson_interval(k, n)
+    return f"{k / n:.2f} [{lo:.2f}, {hi:.2f}]"
+
+
+def format_table(task: str, method: str, results: list[TrialResult], conditions: list[str]) -> str:
+    """Markdown tables in the paper's layout (see the module docstring)."""
+    by = {c: [r for r in results if r.condition == c] for c in conditions}
+    n_trials = {c: len(v) for c, v in by.items()}
+    lines = []
+    if task == "packing":
+        bases = [b for b in conditions if b != "real_objects"]
+        if bases:
+            head = bases + ["average"]
+            lines += ["Table 1: packing success rate (95 % Wilson interval), "
+                      + ", ".join(f"{b} n={n_trials[b]}" for b in bases), "",
+                      "| method | " + " | ".join(head) + " |", "|---" * (len(head) + 1) + "|",
+                      f"| {method} | " + " | ".join(_rate_cell(by[b]) for b in bases)
+                      + f" | {_rate_cell([r for b in bases for r in by[b]])} |", ""]
+        if "real_objects" in conditions:
+            lines += [f"Table 2: real-object packing success rate (n={n_trials['real_objects']})", "",
+                      "| method | success |", "|---|---|", f"| {method} | {_rate_cell(by['real_objects'])} |", ""]
+    else:
+        def cell(rs):
+            e = [r.metric["error_g"] for r in rs if "error_g" in r.metric]
+            return f"{np.mean(e):.2f} +- {np.std(e):.2f}" if e else "-"
+
+        head = conditions + ["average"]
+        lines += [f"Table 3: pouring mean |poured - {POURING_TARGET_G:g} g| (g), mean +- std", "",
+                  "| method | " + " | ".join(head) + " |", "|---" * (len(head) + 1) + "|",
+                  f"| {method} | " + " | ".join(cell(by[c]) for c in conditions)
+                  + f" | {cell(results)} |", ""]
+    reasons = {}
+    for r in results:
+        reasons.setdefault(r.condition, {}).setdefault(r.reason, 0)
+        reasons[r.condition][r.reason] += 1
+    lines += ["Outcomes: " + "; ".join(f"{c}: " + ", ".join(f"{k} {v}" for k, v in d.items())
+                                       for c, d in reasons.items()), ""]
+    return "\n".join(lines)
+
+
+def plot_attention(trace: dict, path, title: str = "") -> Path:
+    """Fig. 5: aggregated attention per modality over time, contact onset and the end."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from mulsa_drake.io import write_bytes_atomic
+
+    fig, ax = plt.subplots(figsize=(7, 3.2), dpi=110)
+    t = np.asarray(trace.get("attention_time") or [], float)
+    att = np.asarray(trace.get("attention") or np.zeros((0, 3)), float).reshape(-1, 3)
+    for i, (name, colour) in enumerate((("vision", "tab:blue"), ("audio", "tab:orange"), ("touch", "tab:green"))):
+        if len(t):
+            ax.plot(t, att[:, i], label=name, color=colour)
+    if trace.get("onset") is not None:
+        ax.axvline(trace["onset"], color="k", ls="--", lw=1, label=f"contact (> {CONTACT_THRESHOLD_N:g} N)")
+    end = trace.get("end")
+    if end is not None:
+        ax.axvline(end, color="tab:red", ls=":", lw=1.2,
+                   label="inserted" if trace.get("reason") == "inserted" else f"end ({trace.get('reason')})")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("attention score")
+    ax.set_ylim(0, 1)
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7, loc="upper right")
+    fig.tight_layout()
+    import io
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    return write_bytes_atomic(path, buf.getvalue())
+
+
+def default_conditions(task: str) -> list[str]:
+    return list(TABLE1_BASES) if task == "packing" else ["mass_60", "mass_100"]
+
+
+__all__ = ["evaluate", "run_trial", "wilson_interval", "format_table", "plot_attention", "EvaluationError",
+           "TrialResult", "EvaluationReport", "EVAL_SEED_OFFSET"]

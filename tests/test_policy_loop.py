@@ -1,0 +1,225 @@
+"""Closing the loop: FusionPolicySystem in the station, replay, and `mulsa evaluate`."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+from pydrake.systems.framework import DiagramBuilder
+
+from mulsa_drake.config import dump_scenario
+from mulsa_drake.data.recorder import EpisodeRecorder, episode_attrs
+from mulsa_drake.data.store import Dataset
+from mulsa_drake.data.training import load_training_episodes
+from mulsa_drake.episodes import expert_for, task_for
+from mulsa_drake.evaluation import EvaluationError, check_task_supported, run_trial, wilson_interval
+from mulsa_drake.learning import preprocess
+from mulsa_drake.learning.checkpoint import load_checkpoint, save_checkpoint
+from mulsa_drake.learning.dataset import WindowDataset
+from mulsa_drake.learning.models import build_model
+from mulsa_drake.learning.testing import tiny_model_config, tiny_window
+from mulsa_drake.policies import ActionSequencePolicy
+from mulsa_drake.policy_system import FusionPolicySystem
+from mulsa_drake.station import build_station
+from mulsa_drake.tasks.common import EpisodeLoop
+
+sys.path.insert(0, __file__.rsplit("/", 1)[0])
+from test_data import small_scenario  # noqa: E402
+
+
+def _tiny_checkpoint(path, modalities="vat", task="packing", seed=0):
+    torch.manual_seed(seed)
+    model = build_model(tiny_model_config(modalities=modalities, task=task), load_pretrained=False)
+    fe = {"tactile": preprocess.get_tactile_difference("auto")[1], "audio": preprocess.get_audio_frontend("auto")[2]}
+    return save_checkpoint(path, model, window_config=tiny_window(), frontends=fe)
+
+
+@pytest.fixture(scope="module")
+def ckpt(tmp_path_factory):
+    root = tmp_path_factory.mktemp("ck")
+    _tiny_checkpoint(root / "best")
+    return root
+
+
+def test_ports_rate_and_constant_outputs(ckpt):
+    sc = small_scenario(time_limit=0.5)
+    st = build_station(sc)
+    pol = FusionPolicySystem(ckpt, st)
+    names = [pol.get_input_port(i).get_name() for i in range(pol.num_input_ports())]
+    assert names == ["camera.rgb_image", "gelsight_left.tactile_image", "gelsight_right.tactile_image",
+                     "microphone.audio_buffer", "microphone.sample_count"]
+    assert [pol.get_output_port(i).get_name() for i in range(pol.num_output_ports())] == [
+        "action", "command", "attention", "logits"]
+    assert pol.alignment == "none"
+    loop = EpisodeLoop(st, pol, task_for(sc))
+    seen = []
+
+    def obs(root):
+        pc = pol.GetMyContextFromRoot(root)
+        out = [np.array(pol.GetOutputPort(n).Eval(pc)) for n in ("action", "command", "attention")]
+        seen.append((root.get_time(), pol.memory(pc).steps, *out))
+
+    loop.run(3, observers=[(50.0, obs)])
+    by_steps = {}
+    for t, steps, a, c, att in seen:
+        # 10 Hz ticks at t_k + 0.1 ms
+        assert steps == (int(np.floor((t - 1e-4) / 0.1 + 1e-9)) + 1 if t > 1e-4 else 0), t
+        by_steps.setdefault(steps, []).append((a, c, att))
+        assert set(np.unique(a)) <= {-1.0, 0.0, 1.0}
+        np.testing.assert_allclose(c, st.action_space.displacement(a))
+        if steps:
+            assert att.sum() == pytest.approx(1.0, abs=1e-5)
+    assert max(by_steps) == 5
+    for rows in by_steps.values():  # outputs constant between ticks
+        for a, _, att in rows[1:]:
+            np.testing.assert_array_equal(a, rows[0][0])
+            np.testing.assert_array_equal(att, rows[0][2])
+
+
+def test_audio_touch_checkpoint_aligns_with_the_scripted_rule(tmp_path):
+    _tiny_checkpoint(tmp_path / "at", modalities="at")
+    sc = small_scenario(time_limit=0.5)
+    sc.camera.enabled = False
+    st = build_station(sc.validate())
+    pol = FusionPolicySystem(tmp_path / "at", st)
+    assert pol.alignment == "scripted"
+    assert "panda.tcp_pose_measured" in [pol.get_input_port(i).get_name() for i in range(pol.num_input_ports())]
+    loop = EpisodeLoop(st, pol, task_for(sc))
+    acts = []
+    loop.run(5, on_tick=lambda r: acts.append((np.array(pol.GetOutputPort("action").Eval(pol.GetMyContextFromRoot(r))),
+                                              pol.memory(pol.GetMyContextFromRoot(r)).aligning)))
+    start = task_for(sc).start_pose(st, 5)[1]["start_offset_xy"]
+    a0, aligning = acts[0]
+    assert aligning
+    expected_xy = [-np.sign(v) if abs(v) > 0.6 * sc.packing.step else 0 for v in start]
+    assert list(a0[:2]) == expected_xy
+    with pytest.raises(ValueError, match="'pouring' policy"):
+        _tiny_checkpoint(tmp_path / "po", task="pouring")
+        FusionPolicySystem(tmp_path / "po", st)
+
+
+def _shadow(expert, fusion):
+    """Expert drives the station; the fusion policy runs alongside on the same inputs."""
+    b = DiagramBuilder()
+    e, f = b.AddNamedSystem("expert", expert), b.AddNamedSystem("fusion", fusion)
+    exported = {}
+    for s in (e, f):
+        for i in range(s.num_input_ports()):
+            port = s.get_input_port(i)
+            if port.get_name() in exported:
+                b.ConnectInput(exported[port.get_name()], port)
+            else:
+                exported[port.get_name()] = b.ExportInput(port, port.get_name())
+    b.ExportOutput(e.GetOutputPort("action"), "action")
+    return b.Build()
+
+
+def test_live_logits_match_the_training_loader(ckpt, tmp_path):
+    sc = small_scenario("back_flat", time_limit=1.5)
+    st = build_station(sc)
+    ck = load_checkpoint(ckpt / "best")
+    fusion = FusionPolicySystem(ck, st)
+    loop = EpisodeLoop(st, _shadow(expert_for(st), fusion), task_for(sc))
+    rec = EpisodeRecorder(loop)
+    live = {}
+
+    def on_tick(root):
+        rec.on_tick(root)
+        pc = fusion.GetMyContextFromRoot(root)
+        live[round(fusion.memory(pc).last_tick, 6)] = np.array(fusion.GetOutputPort("logits").Eval(pc))
+
+    outcome = loop.run(11, on_tick=on_tick, observers=rec.observers())
+    ds = Dataset.create_or_open(tmp_path / "ds", "packing")
+    ds.write_episode("back_flat_s00011", rec.arrays(), episode_attrs(sc, 11, outcome, "expert"))
+    (ep,) = load_training_episodes(tmp_path / "ds", include_failed=True)
+    wd = WindowDataset([ep], ck.window_config, ck.model_config.modalities, "packing", training=False)
+    with torch.inference_mode():
+        offline = ck.model(wd.collate(list(range(len(wd)))).inputs).logits.double().numpy()
+    compared = 0
+    for k, t in enumerate(ep.action_times):
+        if round(float(t), 6) in live:
+            np.testing.assert_allclose(live[round(float(t), 6)], offline[k], rtol=1e-4, atol=1e-4, err_msg=str(t))
+            compared += 1
+    assert compared == len(ep.action_times) - 1  # every tick but the last (its update comes after the end)
+
+
+def _peg_pose(loop):
+    st = loop.station
+    pctx = st.plant.GetMyContextFromRoot(loop.context)
+    return st.plant.EvalBodyPoseInWorld(pctx, st.scene.object_body).GetAsMatrix4()
+
+
+def test_replaying_recorded_actions_reproduces_the_episode():
+    sc = small_scenario("left_flat", time_limit=2.0)
+    sc.camera.enabled = False
+    sc.gelsight.enabled = False
+    sc.validate()
+    st = build_station(sc)
+    loop = EpisodeLoop(st, expert_for(st), task_for(sc))
+    rec = EpisodeRecorder(loop)
+    outcome, _ = run_trial(loop, 4, record=rec)
+    arrays = rec.arrays()
+    X_end = _peg_pose(loop)
+    # Row 0 is the expert's decision at t = 0 (used by the command at 0.1 s); the recorder's
+    # first row is the decision at 0.1 s. The command at 0.1 s recorded it times the step.
+    first = np.round(arrays["action.command"][0] / sc.packing.step)
+    seq = np.vstack([first, arrays["action"]]).astype(float)
+    st2 = build_station(sc)
+    loop2 = EpisodeLoop(st2, ActionSequencePolicy(seq, sc.policy_rate_hz), task_for(sc))
+    again, _ = run_trial(loop2, 4, record=EpisodeRecorder(loop2))  # same observer stops as the recording
+    assert (again.success, again.reason, again.sim_time) == (outcome.success, outcome.reason, outcome.sim_time)
+    np.testing.assert_array_equal(_peg_pose(loop2), X_end)
+
+
+def _cli(*args, timeout=900):
+    return subprocess.run([sys.executable, "-m", "mulsa_drake.cli", "evaluate", *args], capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def test_evaluate_cli_end_to_end(ckpt, tmp_path):
+    scen = tmp_path / "small.yaml"
+    scen.write_text(dump_scenario(small_scenario(time_limit=0.8)))
+    out = tmp_path / "res"
+    r = _cli("--task", "packing", "--checkpoint", str(ckpt), "--trials-per-base", "1", "--bases", "back_flat",
+             "left_flat", "--workers", "2", "--out", str(out), "--scenario", str(scen), "--videos", "1",
+             "--replays", "1", "--no-progress")
+    assert r.returncode == 0, r.stderr
+    table = (out / "results.md").read_text()
+    assert "Table 1" in table and "| MulSA (V+A+T) |" in table and "back_flat" in table and "average" in table
+    rows = json.loads((out / "trials.json").read_text())["trials"]
+    assert [(t["condition"], t["seed"]) for t in rows] == [("back_flat", 100000), ("left_flat", 100000)]
+    assert all(t["reason"] == "timeout" and t["sim_time"] == pytest.approx(0.8) for t in rows)
+    csv_lines = (out / "trials.csv").read_text().strip().splitlines()
+    assert csv_lines[0] == "condition,seed,success,reason,duration,sim_time" and len(csv_lines) == 3
+    assert (out / "fig5_back_flat_s100000.png").stat().st_size > 1000
+    assert (out / "videos" / "back_flat_s100000.mp4").is_file()
+    assert (out / "replays" / "back_flat_s100000.html").is_file()
+    trace = json.loads((out / "traces" / "left_flat_s100000.json").read_text())
+    assert len(trace["attention"]) == len(trace["time"]) == 8
+
+
+def test_evaluate_bad_input(ckpt, tmp_path):
+    _tiny_checkpoint(tmp_path / "pour" / "best", task="pouring")
+    cases = [
+        (["--task", "packing", "--checkpoint", str(tmp_path / "nope")], "no checkpoint at"),
+        (["--task", "packing", "--checkpoint", str(tmp_path / "pour")], "is a 'pouring' policy, not 'packing'"),
+        (["--task", "packing", "--checkpoint", str(ckpt), "--trials-per-base", "0"], "positive integer"),
+        (["--task", "packing", "--checkpoint", str(ckpt), "--bases", "round"], "unknown base 'round'"),
+    ]
+    try:
+        check_task_supported("pouring")
+    except EvaluationError:  # until the pouring station exists
+        cases.append((["--task", "pouring", "--checkpoint", str(tmp_path / "pour")], "pouring evaluation needs"))
+    for args, fragment in cases:
+        r = _cli(*args, "--out", str(tmp_path / "o"), timeout=120)
+        assert r.returncode == 2, (args, r.stderr)
+        assert fragment in r.stderr and "Traceback" not in r.stderr, (args, r.stderr)
+        assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_wilson_interval():
+    assert wilson_interval(10, 10) == pytest.approx((0.7225, 1.0), abs=1e-4)
+    lo, hi = wilson_interval(5, 10)
+    assert lo == pytest.approx(0.2366, abs=1e-4) and hi == pytest.approx(0.7634, abs=1e-4)
