@@ -159,28 +159,6 @@ def _hash(seed: int, block: int, stream: int) -> int:
 
 # ----------------------------------------------------------------------------- modal bank
 
-#: contact times from this long [s] up (soft materials: rubber, sponge, fabric, plush; >= 44
-#: samples) spread impulses and force steps over the half-sine force pulse itself, so a soft
-#: contact's sound rises over ~tau / 2; shorter pulses (hard materials, <= 7 samples) are a
-#: delta weighted by the pulse-spectrum envelope S, which is the same to within ~0.15 ms.
-PULSE_MIN_CONTACT_TIME = 1e-3
-
-
-def contact_pulse(contact_time_s: float, sample_rate: float) -> np.ndarray:
-    """Unit-area samples of a half-sine force pulse lasting ``contact_time_s``.
-
-    ``p[j]`` is the integral of ``(pi / (2 tau)) sin(pi t / tau)`` over sample j's interval
-    ``[j, j + 1) / fs``, j = 0..ceil(tau fs) - 1, so ``sum(p) = 1`` exactly and a force
-    ``J * p`` delivers the impulse J.
-    """
-    x = float(contact_time_s) * float(sample_rate)  # pulse length in samples
-    if not x > 0.0:
-        raise ValueError(f"contact_time_s * sample_rate must be > 0, got {x!r}")
-    edges = np.minimum(np.arange(math.ceil(x) + 1, dtype=float), x)
-    c = np.cos(np.pi * edges / x)
-    return 0.5 * (c[:-1] - c[1:])
-
-
 class ModalBank:
     """Constant tables of the resonator bank for a list of materials at one block size.
 
@@ -195,18 +173,12 @@ class ModalBank:
     * ``"step"``: a step dF [N] of the contact force, rising over ~tau: its ringing part equals
       an impulse dF / (2 pi f_k), weight ``a_k S(f_k tau) / (2 pi f_k)`` (a piezo is AC
       coupled: the static deflection is not sound);
-    * ``"scr"``: dense force noise [N s per sample] (scraping), weight ``a_k``;
-    * ``"pulse_imp"`` / ``"pulse_step"``: weights ``a_k`` / ``a_k / (2 pi f_k)`` without
-      ``S``, for inputs already shaped by the contact pulse (``pulse_input``): the pulse's own
-      spectrum does the low-pass that ``S`` approximates, and its duration the slow rise.
-
-    ``pulses[m]`` is the material's ``contact_pulse`` if its contact time is at least
-    ``PULSE_MIN_CONTACT_TIME``, else None (its events are deltas of kind imp/step).
+    * ``"scr"``: dense force noise [N s per sample] (scraping), weight ``a_k``.
 
     ``step`` advances one block; it is a pure function of its arguments.
     """
 
-    KINDS = ("imp", "step", "scr", "pulse_imp", "pulse_step")
+    KINDS = ("imp", "step", "scr")
 
     def __init__(self, materials: Sequence[AcousticMaterial], sample_rate: float,
                  block_size: int):
@@ -227,13 +199,8 @@ class ModalBank:
                 w["imp"].append(shaped)
                 w["step"].append(shaped / (2.0 * np.pi * f))
                 w["scr"].append(a)
-                w["pulse_imp"].append(a)
-                w["pulse_step"].append(a / (2.0 * np.pi * f))
             slices.append(slice(start, len(freqs)))
         self.slices = slices
-        self.pulses = [contact_pulse(m.contact_time_s, self.sample_rate)
-                       if m.contact_time_s >= PULSE_MIN_CONTACT_TIME else None
-                       for m in self.materials]
         self.num_modes = K = len(freqs)
         f = np.array(freqs, dtype=float)
         eta = np.array(etas, dtype=float)
@@ -262,46 +229,28 @@ class ModalBank:
                 self.kernel_fft[(m, kind)] = np.fft.rfft(h, self.nfft)
         self._noise_response = {}
 
-    def pulse_input(self, m: int, events: Sequence[tuple[int, float]],
-                    pending: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-        """Per-sample input of this block for events spread over material m's contact pulse.
-
-        Args:
-            m: material index (``pulses[m]`` must not be None).
-            events: [(sample offset n0, value), ...]: a pulse ``value * pulses[m]`` starts at
-                each n0 (value J [N s] for "pulse_imp", dF [N] for "pulse_step").
-            pending: the tail of earlier pulses running into this block (len(pulse) - 1
-                samples, aligned at sample 0), or None.
-        Returns:
-            (u (N,) the input of this block (a dense input), new pending tail).
-        """
-        p = self.pulses[m]
-        L, N = len(p), self.block_size
-        u = np.zeros(N + L - 1)
-        if pending is not None:
-            u[: L - 1] += pending
-        for n0, value in events:
-            u[n0 : n0 + L] += value * p
-        return u[:N], u[N:]
-
     def noise_response(self, m: int, kind: str = "scr") -> tuple[np.ndarray, np.ndarray]:
-        """(Y0, Y1): zero-state block responses of material m to each noise-table segment.
+        """(Y, Z) for the noise-table segments through the modes of (material m, kind).
 
-        ``Y0[j]`` is the output over the block of the input ``seg_j`` (``Y1[j]``: of
-        ``ramp * seg_j``) through the modes of (m, kind); computed once per material on first
-        use (one batched FFT convolution), so a scraping contact then costs two scaled vector
-        additions per block instead of spectra and an inverse FFT.
+        ``Y[j]`` (2, N) are the zero-state block outputs for the inputs ``seg_j`` and
+        ``ramp * seg_j``; ``Z[j]`` (2, K_m) their end states (weights applied), so the input
+        ``c0 seg_j + c1 ramp seg_j`` adds ``(c0, c1) @ Y[j]`` to the block and
+        ``(c0, c1) @ Z[j]`` to the material's mode states. Computed once per material on
+        first use (one batched FFT convolution): a scraping contact then costs two small dot
+        products per block instead of spectra and an inverse FFT.
         """
         key = (m, kind)
         out = self._noise_response.get(key)
         if out is None:
             N, nfft = self.block_size, self.nfft
-            f0, f1 = self.noise_fft
             k = self.kernel_fft[key]
-            out = (np.ascontiguousarray(np.fft.irfft(f0 * k, nfft)[:, :N]),
-                   np.ascontiguousarray(np.fft.irfft(f1 * k, nfft)[:, :N]))
-            for a in out:
-                a.setflags(write=False)
+            s = self.slices[m]
+            w = self.w[kind][s]
+            Y = np.stack([np.fft.irfft(f * k, nfft)[:, :N] for f in self.noise_fft], axis=1)
+            Z = np.stack([q[:, s] * w for q in self.noise_proj], axis=1)
+            out = (np.ascontiguousarray(Y), np.ascontiguousarray(Z))
+            for arr in out:
+                arr.setflags(write=False)
             self._noise_response[key] = out
         return out
 
@@ -330,8 +279,7 @@ class ModalBank:
             z: complex mode states at the end of the previous block.
             events: {(material index, kind): [(sample offset n0, value), ...]}, value J [N s]
                 for "imp", dF [N] for "step".
-            dense: {(material index, kind): (N,) per-sample input}, e.g. force * (1 / fs), or
-                a ``pulse_input`` for the kinds "pulse_imp" / "pulse_step".
+            dense: {(material index, kind): (N,) per-sample input}, e.g. force * (1 / fs).
             noise: {(material index, kind): [(segment j, c0, c1), ...]}: the input
                 ``c0 * seg_j + c1 * ramp * seg_j`` (needs ``set_noise_table``).
         """
@@ -352,20 +300,15 @@ class ModalBank:
                 z[s] += self.w[kind][s] * ((self.Q_re[s] @ u) + 1j * (self.Q_im[s] @ u))
             y += np.fft.irfft(spec, nfft)[:N]
         if noise:
-            q0, q1 = self.noise_proj
             for (m, kind), items in noise.items():
                 s = self.slices[m]
                 if s.stop == s.start:
                     continue
-                Y0, Y1 = self.noise_response(m, kind)
-                u_q = 0.0
+                Y, Z = self.noise_response(m, kind)
                 for j, c0, c1 in items:
-                    y += c0 * Y0[j]
-                    u_q = u_q + c0 * q0[j, s]
-                    if c1:
-                        y += c1 * Y1[j]
-                        u_q = u_q + c1 * q1[j, s]
-                z[s] += self.w[kind][s] * u_q
+                    c = (c0, c1)
+                    y += np.dot(c, Y[j])
+                    z[s] += np.dot(c, Z[j])
         for (m, kind), evs in events.items():
             s = self.slices[m]
             if s.stop == s.start:
@@ -414,14 +357,18 @@ class AudioHistory:
         return AudioHistory((zero,) * num_blocks, 0)
 
     def appended(self, new_blocks: Sequence[np.ndarray]) -> AudioHistory:
-        frozen = []
-        for b in new_blocks:
-            b = np.array(b, dtype=float)
-            b.setflags(write=False)
-            frozen.append(b)
+        """A new record with ``new_blocks`` (copied into one read-only array) at the end."""
+        k = len(new_blocks)
+        if k == 0:
+            return self
+        chunk = np.array(new_blocks, dtype=float)  # (k, N): one copy
+        chunk.setflags(write=False)
+        frozen = tuple(chunk)  # read-only row views
         keep = len(self.blocks)
-        return AudioHistory((self.blocks + tuple(frozen))[len(frozen):][:keep] if keep else (),
-                            self.filed + len(frozen))
+        if not keep:
+            return AudioHistory((), self.filed + k)
+        blocks = self.blocks[k:] + frozen if k <= keep else frozen[k - keep :]
+        return AudioHistory(blocks, self.filed + k)
 
     def __deepcopy__(self, memo):
         return self
@@ -430,26 +377,16 @@ class AudioHistory:
         return self
 
 
-_ZERO3 = (0.0, 0.0, 0.0)
-_ZERO6 = (0.0,) * 6
+def _body_kin(p: list, Vc: list) -> tuple:
+    """Per-body contact kinematics: ((w_WB, u_B), p_WBo, [w_WB; v_WB]) with
+    u_B = v_WBo - w_WB x p_WBo (so v_WBc = u_B + w_WB x p_WC for any point C)."""
+    w0, w1, w2, v0, v1, v2 = Vc
+    p0, p1, p2 = p
+    return ((w0, w1, w2, v0 - (w1 * p2 - w2 * p1), v1 - (w2 * p0 - w0 * p2),
+             v2 - (w0 * p1 - w1 * p0)), p, Vc)
 
 
-def _sub(a, b):
-    return (a[0] - b[0], a[1] - b[1], a[2] - b[2])
-
-
-def _dot(a, b):
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-
-
-def _cross(a, b):
-    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
-
-
-def _point_velocity(w, v, r):
-    """v_WBq = v_WBo + w_WB x p_BoBq (all tuples)."""
-    return (v[0] + w[1] * r[2] - w[2] * r[1], v[1] + w[2] * r[0] - w[0] * r[2],
-            v[2] + w[0] * r[1] - w[1] * r[0])
+_ZERO_KIN = ((0.0,) * 6, (0.0, 0.0, 0.0), [0.0] * 6)  # an anchored body
 
 
 class ContactMicrophone(LeafSystem):
@@ -471,11 +408,12 @@ class ContactMicrophone(LeafSystem):
         sample_count: number of samples synthesised so far (vector of size 1); the newest
             sample of ``audio_buffer`` / ``audio`` has index sample_count - 1 (t = index / fs).
 
-    State (Context): discrete groups ``modes`` (resonator, external-resonator and high-pass
-    states), ``contacts`` (per tracked contact: geometry pair, previous normal force, previous
-    scrape amplitude, material, gain), ``velocities`` (V_WB of bodies with geometry at the last
-    update), ``count`` (blocks synthesised), ``recent`` (a ring of the last 10 blocks);
-    abstract ``history`` (AudioHistory: the older blocks). A periodic discrete update
+    State (Context): discrete group 0 ``state`` = [blocks synthesised, contacts tracked |
+    ``modes`` (resonator, external-resonator and high-pass states) | ``contacts`` (per tracked
+    contact: geometry pair, previous normal force, previous scrape amplitude, material, gain) |
+    ``velocities`` (V_WB of movable bodies with geometry at the last update)] (one group, so an
+    update fetches it with one call), discrete group 1 ``recent`` (a ring of the last 10
+    blocks); abstract ``history`` (AudioHistory: the older blocks). A periodic discrete update
     (``update_period``, offset 0) synthesises into ``recent``; a periodic unrestricted update
     every 5 blocks files the blocks not yet filed into the history. Initialization events reset
     everything; the contacts present in the first block (t = 0) are adopted as the initial
@@ -569,6 +507,14 @@ class ContactMicrophone(LeafSystem):
         self._anchored = {b for b in range(nb) if inv_mass[b] == 0.0}
         self._sound_bodies = sorted({b for (_, b, _) in self._geom.values()} - self._anchored)
         self._sound_row = {b: r for r, b in enumerate(self._sound_bodies)}
+        # per-geometry constants for the contact loop: (stable index, body index, material,
+        # body in the microphone's group, body anchored, inverse mass of the body's weld group)
+        self._ginfo = {gv: (i, b, m, b in self._group, b in self._anchored, inv_mass[b])
+                       for gv, (i, b, m) in self._geom.items()}
+        # the struck (sounding) material of a pair: dom[ma][mb], -1 for an exact tie
+        soft = self._softness
+        self._dom = [[ma if soft[ma] > soft[mb] else mb if soft[mb] > soft[ma] else -1
+                      for mb in range(len(soft))] for ma in range(len(soft))]
         self._other_gain = 10.0 ** (config.other_contact_gain_db / 20.0)
         self._hop_gain = 10.0 ** (config.transmission_gain_db / 20.0)
         self._ramp = np.arange(1, N + 1) / N
@@ -580,6 +526,7 @@ class ContactMicrophone(LeafSystem):
         self._noise = noise
         self._bank.set_noise_table(noise)
         self._num_segments = self._bank.noise_segments.shape[0]
+        self._noise_max = float(np.max(np.abs(noise)))
 
         # --- ports
         self._contact_port = self.DeclareAbstractInputPort(
@@ -597,11 +544,18 @@ class ContactMicrophone(LeafSystem):
         # --- state
         K = self._bank.num_modes
         # modes (re, im), external resonators (re, im), high-pass (x_prev, y_prev)
-        self._s_modes = self.DeclareDiscreteState(2 * K + 2 * self._n_ext + 2)
-        self._s_slots = self.DeclareDiscreteState(_SLOT_FIELDS * config.max_contacts)
-        self._s_vprev = self.DeclareDiscreteState(6 * len(self._sound_bodies))
-        self._s_count = self.DeclareDiscreteState(1)  # blocks synthesised
-        self._s_recent = self.DeclareDiscreteState(self._R * N)  # block k in slot k mod 2S
+        # One group ``state`` (one accessor call per update) laid out as
+        # [blocks synthesised, contacts tracked | modes (re, im), external resonators (re, im),
+        #  high-pass (x_prev, y_prev) | contacts (_SLOT_FIELDS each) | velocities (6 each)]
+        # and the ring ``recent`` (block k in slot k mod 2S).
+        n_modes = 2 * K + 2 * self._n_ext + 2
+        self._modes_sl = slice(2, 2 + n_modes)
+        self._slots_sl = slice(self._modes_sl.stop,
+                               self._modes_sl.stop + _SLOT_FIELDS * config.max_contacts)
+        self._vprev_sl = slice(self._slots_sl.stop,
+                               self._slots_sl.stop + 6 * len(self._sound_bodies))
+        self._s_state = self.DeclareDiscreteState(self._vprev_sl.stop)
+        self._s_recent = self.DeclareDiscreteState(self._R * N)
         self._s_hist = self.DeclareAbstractState(
             AbstractValue.Make(AudioHistory.empty(self._num_blocks, N)))
         self._p_seed = self.DeclareNumericParameter(BasicVector([float(config.seed)]))
@@ -663,7 +617,7 @@ class ContactMicrophone(LeafSystem):
 
     def _recent(self, context, hist) -> list[np.ndarray]:
         """Blocks synthesised since the last filing, oldest first."""
-        count = int(context.get_discrete_state(self._s_count).GetAtIndex(0))
+        count = int(context.get_discrete_state(self._s_state).GetAtIndex(0))
         ring = context.get_discrete_state(self._s_recent).value()
         N, R = self._N, self._R
         return [ring[(k % R) * N : (k % R + 1) * N] for k in range(hist.filed, count)]
@@ -699,42 +653,6 @@ class ContactMicrophone(LeafSystem):
         return group
 
     # ------------------------------------------------------------------ contact gathering
-    def _contacts(self, context):
-        """[(geom A, geom B, c_W, n_W or None, F_A_W)] from the current contact results.
-
-        ``n_W`` is the unit normal along the normal force on A (None: to be estimated);
-        ``F_A_W`` is the net contact force on A's body. All vectors as tuples.
-        """
-        results = self._contact_port.Eval(context)
-        out = []
-        geom = self._geom
-        for i in range(results.num_hydroelastic_contacts()):
-            info = results.hydroelastic_contact_info(i)
-            surf = info.contact_surface()
-            ga, gb = geom.get(surf.id_M().get_value()), geom.get(surf.id_N().get_value())
-            if ga is None or gb is None:
-                continue
-            out.append((ga, gb, surf.centroid().tolist(), None,
-                        info.F_Ac_W().get_coeffs().tolist()[3:]))
-        for i in range(results.num_point_pair_contacts()):
-            info = results.point_pair_contact_info(i)
-            pp = info.point_pair()
-            ga, gb = geom.get(pp.id_A.get_value()), geom.get(pp.id_B.get_value())
-            if ga is None or gb is None:
-                continue
-            # contact_force is on B; the force on A is its negative; nhat_BA_W points B -> A.
-            f = info.contact_force().tolist()
-            out.append((ga, gb, info.contact_point().tolist(),
-                        np.asarray(pp.nhat_BA_W).tolist(), (-f[0], -f[1], -f[2])))
-        return out
-
-    def _dominant(self, ma: int, mb: int, a_in_group: bool) -> int:
-        """The softer material sounds (longer contact time, then higher loss factor)."""
-        sa, sb = self._softness[ma], self._softness[mb]
-        if sa == sb:
-            return ma if a_in_group else mb
-        return ma if sa > sb else mb
-
     def _distances(self, bodies_in_contact: list[tuple[int, int]]) -> dict[int, int]:
         """Hop distance (<= transmission_hops) from the microphone group via touching bodies."""
         dist = dict.fromkeys(self._group, 0)
@@ -756,97 +674,176 @@ class ContactMicrophone(LeafSystem):
             frontier = nxt
         return dist
 
-    def _evaluate_contacts(self, context, vprev, V, known=()):
+    def _evaluate_contacts(self, context, vprev, V, known=(), kin=None):
         """{key: (F_n, scrape, material, gain, dv_n, m_eff)} for the current contacts.
 
         key: the sorted pair of stable geometry indices; F_n normal force [N]; scrape the
         scraping force-noise amplitude [N] (gain applied); dv_n the normal approach speed lost
         since the previous update [m/s] (0 without ``vprev`` or for keys in ``known``, the
-        contacts already tracked); m_eff the reduced mass [kg].
+        contacts already tracked); m_eff the reduced mass [kg] (0 when not an onset).
+        ``kin`` (a dict, filled here) caches per body (p_WBo, [w_WB; v_WB]) as lists.
+
+        One pass over the contact results with per-geometry constants looked up once
+        (``_ginfo``) and each body's pose and velocity read once per block; scalar float
+        arithmetic (for a handful of contacts it is several times faster than numpy arrays).
         """
-        raw = self._contacts(context)
+        results = self._contact_port.Eval(context)
+        nh = results.num_hydroelastic_contacts()
+        npp = results.num_point_pair_contacts()
+        if not (nh or npp):
+            return {}
+        ginfo = self._ginfo
+        raw = []
+        for i in range(nh):
+            info = results.hydroelastic_contact_info(i)
+            surf = info.contact_surface()
+            ga, gb = ginfo.get(surf.id_M().get_value()), ginfo.get(surf.id_N().get_value())
+            if ga is None or gb is None:
+                continue
+            raw.append((ga, gb, surf.centroid().tolist(), None,
+                        info.F_Ac_W().translational().tolist()))
+        for i in range(npp):
+            info = results.point_pair_contact_info(i)
+            pp = info.point_pair()
+            ga, gb = ginfo.get(pp.id_A.get_value()), ginfo.get(pp.id_B.get_value())
+            if ga is None or gb is None:
+                continue
+            # contact_force is on B; the force on A is its negative; nhat_BA_W points B -> A.
+            f = info.contact_force().tolist()
+            raw.append((ga, gb, info.contact_point().tolist(),
+                        np.asarray(pp.nhat_BA_W).tolist(), [-f[0], -f[1], -f[2]]))
         if not raw:
             return {}
-        X = self._pose_port.Eval(context)
-        anchored = self._anchored
+        if kin is None:
+            kin = {}
+        X = None
         slip_thr = self._config.slip_threshold
-        pairs = [(ga[1], gb[1]) for ga, gb, *_ in raw]
-        dist = self._distances(pairs)
         hops = self._config.transmission_hops
+        dist = self._distances([(ga[1], gb[1]) for ga, gb, *_ in raw]) if hops > 0 else None
+        other_gain, hop_gain = self._other_gain, self._hop_gain
+        rough, dom, sound_row = self._rough, self._dom, self._sound_row
+        sqrt = math.sqrt
         rows = {}
-        for (ga, gb, c, n, F), (ba, bb) in zip(raw, pairs, strict=True):
-            fmag = math.sqrt(_dot(F, F))
+        for ga, gb, c, n, F in raw:
+            F0, F1, F2 = F
+            fmag = sqrt(F0 * F0 + F1 * F1 + F2 * F2)
             if fmag <= 0.0:
                 continue
-            ra = rb = _ZERO3
-            va = vb = _ZERO3
-            if ba not in anchored:
-                ra = _sub(c, X[ba].translation().tolist())
-                Va = V[ba].get_coeffs().tolist()  # [w; v]
-                va = _point_velocity(Va[:3], Va[3:], ra)
-            if bb not in anchored:
-                rb = _sub(c, X[bb].translation().tolist())
-                Vb = V[bb].get_coeffs().tolist()
-                vb = _point_velocity(Vb[:3], Vb[3:], rb)
-            v_rel = _sub(va, vb)
+            ba, bb = ga[1], gb[1]
+            # Per body (once per block): w_WB and u_B = v_WBo - w_WB x p_WBo, the velocity of
+            # the body-fixed point at the world origin, so that v_WBc = u_B + w_WB x p_WC.
+            ka = _ZERO_KIN if ga[4] else kin.get(ba)
+            if ka is None:
+                if X is None:
+                    X = self._pose_port.Eval(context)
+                ka = kin[ba] = _body_kin(X[ba].translation().tolist(),
+                                         V[ba].get_coeffs().tolist())
+            kb = _ZERO_KIN if gb[4] else kin.get(bb)
+            if kb is None:
+                if X is None:
+                    X = self._pose_port.Eval(context)
+                kb = kin[bb] = _body_kin(X[bb].translation().tolist(),
+                                         V[bb].get_coeffs().tolist())
+            aw0, aw1, aw2, au0, au1, au2 = ka[0]
+            bw0, bw1, bw2, bu0, bu1, bu2 = kb[0]
+            c0, c1, c2 = c
+            # velocity of A relative to B at the contact point
+            w0, w1, w2 = aw0 - bw0, aw1 - bw1, aw2 - bw2
+            v0 = au0 - bu0 + w1 * c2 - w2 * c1
+            v1 = au1 - bu1 + w2 * c0 - w0 * c2
+            v2 = au2 - bu2 + w0 * c1 - w1 * c0
             if n is None:  # hydroelastic: normal along the force, corrected for friction
-                n = (F[0] / fmag, F[1] / fmag, F[2] / fmag)
-                vn = _dot(v_rel, n)
-                vt = (v_rel[0] - vn * n[0], v_rel[1] - vn * n[1], v_rel[2] - vn * n[2])
-                vtn = math.sqrt(_dot(vt, vt))
+                n0, n1, n2 = F0 / fmag, F1 / fmag, F2 / fmag
+                vn = v0 * n0 + v1 * n1 + v2 * n2
+                t0, t1, t2 = v0 - vn * n0, v1 - vn * n1, v2 - vn * n2
+                vtn = sqrt(t0 * t0 + t1 * t1 + t2 * t2)
                 if vtn > 1e-9:  # friction is along the slip: remove it from the force
-                    fs = _dot(F, vt) / vtn
-                    fn_vec = (F[0] - fs * vt[0] / vtn, F[1] - fs * vt[1] / vtn,
-                              F[2] - fs * vt[2] / vtn)
-                    nn = math.sqrt(_dot(fn_vec, fn_vec))
+                    fs = (F0 * t0 + F1 * t1 + F2 * t2) / (vtn * vtn)
+                    m0, m1, m2 = F0 - fs * t0, F1 - fs * t1, F2 - fs * t2
+                    nn = sqrt(m0 * m0 + m1 * m1 + m2 * m2)
                     if nn > 0:
-                        n = (fn_vec[0] / nn, fn_vec[1] / nn, fn_vec[2] / nn)
-            Fn = _dot(F, n)
+                        n0, n1, n2 = m0 / nn, m1 / nn, m2 / nn
+            else:
+                n0, n1, n2 = n
+            Fn = F0 * n0 + F1 * n1 + F2 * n2
             if Fn <= 0.0:
                 continue
-            vn = _dot(v_rel, n)
-            slip = max(0.0, math.sqrt(max(0.0, _dot(v_rel, v_rel) - vn * vn)) - slip_thr)
-            key = (ga[0], gb[0]) if ga[0] < gb[0] else (gb[0], ga[0])
-            dv = 0.0
-            if vprev is not None and key not in known:  # onsets only
-                ia, ib = self._sound_row.get(ba), self._sound_row.get(bb)
-                pa = vprev[6 * ia : 6 * ia + 6] if ia is not None else _ZERO6
-                pb = vprev[6 * ib : 6 * ib + 6] if ib is not None else _ZERO6
-                v_prev = _sub(_point_velocity(pa[:3], pa[3:], ra),
-                              _point_velocity(pb[:3], pb[3:], rb))
-                dv = max(0.0, vn - _dot(v_prev, n))  # approach speed -v.n lost
-            inv = self._inv_mass[ba] + self._inv_mass[bb]
-            m_eff = 1.0 / inv if inv > 0 else 0.0
-            mat = self._dominant(ga[2], gb[2], ba in self._group)
-            d = min(dist.get(ba, 1 << 30), dist.get(bb, 1 << 30))
-            gain = (1.0 if d == 0 else self._hop_gain**d if d <= hops else self._other_gain)
-            rows[key] = (Fn, gain * self._rough[mat] * Fn * slip, mat, gain, dv, m_eff)
+            vn = v0 * n0 + v1 * n1 + v2 * n2
+            slip = v0 * v0 + v1 * v1 + v2 * v2 - vn * vn
+            slip = sqrt(slip) - slip_thr if slip > 0.0 else -slip_thr
+            if slip < 0.0:
+                slip = 0.0
+            ia, ib = ga[0], gb[0]
+            key = (ia, ib) if ia < ib else (ib, ia)
+            dv = m_eff = 0.0
+            if key not in known:  # an onset: approach speed lost, reduced mass
+                if vprev is not None:  # the previous velocities at the same contact point
+                    pv0 = pv1 = pv2 = 0.0
+                    row = sound_row.get(ba)
+                    if row is not None:
+                        pw0, pw1, pw2, pu0, pu1, pu2 = vprev[6 * row : 6 * row + 6]
+                        p = ka[1]
+                        r0, r1, r2 = c0 - p[0], c1 - p[1], c2 - p[2]
+                        pv0 = pu0 + pw1 * r2 - pw2 * r1
+                        pv1 = pu1 + pw2 * r0 - pw0 * r2
+                        pv2 = pu2 + pw0 * r1 - pw1 * r0
+                    row = sound_row.get(bb)
+                    if row is not None:
+                        pw0, pw1, pw2, pu0, pu1, pu2 = vprev[6 * row : 6 * row + 6]
+                        p = kb[1]
+                        r0, r1, r2 = c0 - p[0], c1 - p[1], c2 - p[2]
+                        pv0 -= pu0 + pw1 * r2 - pw2 * r1
+                        pv1 -= pu1 + pw2 * r0 - pw0 * r2
+                        pv2 -= pu2 + pw0 * r1 - pw1 * r0
+                    dv = vn - (pv0 * n0 + pv1 * n1 + pv2 * n2)  # approach speed -v.n lost
+                    if dv < 0.0:
+                        dv = 0.0
+                inv = ga[5] + gb[5]
+                m_eff = 1.0 / inv if inv > 0 else 0.0
+            mat = dom[ga[2]][gb[2]]
+            if mat < 0:
+                mat = ga[2] if ga[3] else gb[2]
+            if dist is None:
+                gain = 1.0 if (ga[3] or gb[3]) else other_gain
+            else:
+                d = min(dist.get(ba, 1 << 30), dist.get(bb, 1 << 30))
+                gain = 1.0 if d == 0 else hop_gain**d if d <= hops else other_gain
+            rows[key] = (Fn, gain * rough[mat] * Fn * slip, mat, gain, dv, m_eff)
         return rows
 
-    def _read_velocities(self, V) -> list[float]:
+    def _read_velocities(self, V, kin=None) -> list[float]:
+        """[w_WB; v_WB] of the movable bodies with geometry, concatenated (reusing ``kin``)."""
         out: list[float] = []
         for b in self._sound_bodies:
-            out.extend(V[b].get_coeffs().tolist())  # [w; v]
+            k = kin.get(b) if kin else None
+            out.extend(k[2] if k is not None else V[b].get_coeffs().tolist())  # [w; v]
         return out
 
-    def _write_slots(self, slots, rows):
+    def _write_slots(self, slots, rows, tracked=None) -> int:
+        """Store the rows (the strongest ``max_contacts``); returns how many were stored."""
         cap = self._config.max_contacts
         items = sorted(rows.items(), key=lambda kv: -kv[1][0])[:cap] if len(rows) > cap \
             else rows.items()
-        slots[:] = -1.0
-        for i, ((k0, k1), r) in enumerate(items):
-            slots[_SLOT_FIELDS * i : _SLOT_FIELDS * (i + 1)] = (k0, k1, r[0], r[1], r[2], r[3])
+        flat = []
+        for (k0, k1), r in items:
+            flat += (k0, k1, r[0], r[1], r[2], r[3])
+        n = len(flat)
+        if n:
+            slots[:n] = flat
+        end = len(slots) if tracked is None else _SLOT_FIELDS * tracked
+        if n < end:
+            slots[n:end] = -1.0
+        return n // _SLOT_FIELDS
 
     # ------------------------------------------------------------------ events
     def _initialize(self, context, discrete_state):
         """Reset the discrete state (the contacts of the first block are adopted silently)."""
-        for i in (self._s_modes, self._s_count, self._s_recent):
-            discrete_state.get_mutable_vector(i).get_mutable_value()[:] = 0.0
-        discrete_state.get_mutable_vector(self._s_slots).get_mutable_value()[:] = -1.0
-        V = self._vel_port.Eval(context)
+        discrete_state.get_mutable_vector(self._s_recent).get_mutable_value()[:] = 0.0
+        x = discrete_state.get_mutable_vector(self._s_state).get_mutable_value()
+        x[:] = 0.0
+        x[self._slots_sl] = -1.0
         if self._sound_bodies:
-            discrete_state.get_mutable_vector(self._s_vprev).get_mutable_value()[:] = \
-                self._read_velocities(V)
+            x[self._vprev_sl] = self._read_velocities(self._vel_port.Eval(context))
 
     def _reset_history(self, context, state):
         state.get_mutable_abstract_state(self._s_hist).set_value(
@@ -863,25 +860,24 @@ class ContactMicrophone(LeafSystem):
         cfg = self._config
         N, bank = self._N, self._bank
         seed = int(context.get_numeric_parameter(self._p_seed).GetAtIndex(0))
-        count = discrete_state.get_mutable_vector(self._s_count).get_mutable_value()
-        block = int(count[0])
-        slots = discrete_state.get_mutable_vector(self._s_slots).get_mutable_value()
-        vstate = discrete_state.get_mutable_vector(self._s_vprev).get_mutable_value()
-        modes = discrete_state.get_mutable_vector(self._s_modes).get_mutable_value()
+        x = discrete_state.get_mutable_vector(self._s_state).get_mutable_value()
+        block, tracked = int(x[0]), int(x[1])
+        modes, slots, vstate = x[self._modes_sl], x[self._slots_sl], x[self._vprev_sl]
         K = bank.num_modes
         ts = 1.0 / self._fs
+        # counter-based random numbers: _hash(seed, block, stream) == mix(hbase ^ stream)
+        hbase = ((seed * 0x100000001B3) ^ block) * 0x9E3779B97F4A7C15
 
         prev = {}
-        if slots[0] >= 0:
-            sl = slots.tolist()
+        if tracked:
+            sl = slots[: _SLOT_FIELDS * tracked].tolist()
             for j in range(0, len(sl), _SLOT_FIELDS):
-                if sl[j] < 0:
-                    break
                 prev[(int(sl[j]), int(sl[j + 1]))] = (sl[j + 2], sl[j + 3], int(sl[j + 4]),
                                                       sl[j + 5])
-        vprev = vstate.tolist()
         V = self._vel_port.Eval(context) if self._sound_bodies else None
-        rows = self._evaluate_contacts(context, vprev, V, prev)
+        kin = {}
+        rows = self._evaluate_contacts(context, vstate if V is not None else None, V, prev,
+                                       kin)
         if block == 0:
             # Contacts present in the first block are the initial condition, not onsets. (With
             # the plant's sampled output ports, the default, contact results only exist after
@@ -890,41 +886,38 @@ class ContactMicrophone(LeafSystem):
 
         events: dict[tuple[int, str], list[tuple[int, float]]] = {}
         dense: dict[tuple[int, str], np.ndarray] = {}
-        thr = cfg.force_change_threshold
-        release = cfg.release_gain
-
         noise: dict[tuple[int, str], list[tuple[int, float, float]]] = {}
-        n_seg = self._num_segments
-
-        def add_scrape(mat, s0, s1, stream):
-            """Force noise of std ramping s0 -> s1 [N] over the block (a noise-table segment)."""
-            if s0 < _MIN_SCRAPE and s1 < _MIN_SCRAPE:
-                return
-            j = _hash(seed, block, stream) % n_seg
-            noise.setdefault((mat, "scr"), []).append((j, s0 * ts, (s1 - s0) * ts))
-
-        for key, (Fn, scrape, mat, gain, dv, m_eff) in rows.items():
-            stream = (key[0] << 20) ^ key[1]
-            old = prev.pop(key, None)
-            if old is None:  # onset at the start of the block: collision + load step
-                if m_eff * dv > 0:
-                    events.setdefault((mat, "imp"), []).append((0, gain * m_eff * dv))
-                events.setdefault((mat, "step"), []).append((0, gain * Fn))
-                add_scrape(mat, 0.0, scrape, stream)
-            else:
-                dF = Fn - old[0]
-                if gain * abs(dF) > thr and (dF > 0 or release > 0):
-                    n0 = _hash(seed, block, stream ^ 0x5A5A5A5A) % N
+        if rows or prev:
+            thr = cfg.force_change_threshold
+            release = cfg.release_gain
+            n_seg = self._num_segments
+            for key, (Fn, scrape, mat, gain, dv, m_eff) in rows.items():
+                stream = (key[0] << 20) ^ key[1]
+                old = prev.pop(key, None)
+                if old is None:  # onset at the start of the block: collision + load step
+                    if m_eff * dv > 0:
+                        events.setdefault((mat, "imp"), []).append((0, gain * m_eff * dv))
+                    events.setdefault((mat, "step"), []).append((0, gain * Fn))
+                    s0 = 0.0
+                else:
+                    dF = Fn - old[0]
+                    if gain * abs(dF) > thr and (dF > 0 or release > 0):
+                        n0 = _splitmix((hbase ^ stream ^ 0x5A5A5A5A) & _M64) % N
+                        events.setdefault((mat, "step"), []).append(
+                            (n0, gain * dF * (1.0 if dF > 0 else release)))
+                    s0 = old[1] if old[2] == mat else 0.0
+                if s0 >= _MIN_SCRAPE or scrape >= _MIN_SCRAPE:  # force noise s0 -> scrape
+                    j = _splitmix((hbase ^ stream) & _M64) % n_seg
+                    noise.setdefault((mat, "scr"), []).append((j, s0 * ts, (scrape - s0) * ts))
+            for key, (F_old, s_old, mat, gain) in prev.items():  # contacts that ended
+                stream = (key[0] << 20) ^ key[1]
+                if release > 0 and gain * F_old > thr:
+                    n0 = _splitmix((hbase ^ stream ^ 0x5A5A5A5A) & _M64) % N
                     events.setdefault((mat, "step"), []).append(
-                        (n0, gain * dF * (1.0 if dF > 0 else release)))
-                add_scrape(mat, old[1] if old[2] == mat else 0.0, scrape, stream)
-        for key, (F_old, s_old, mat, gain) in prev.items():  # contacts that ended
-            stream = (key[0] << 20) ^ key[1]
-            if release > 0 and gain * F_old > thr:
-                n0 = _hash(seed, block, stream ^ 0x5A5A5A5A) % N
-                events.setdefault((mat, "step"), []).append((n0, -release * gain * F_old))
-            add_scrape(mat, s_old, 0.0, stream)
-
+                        (n0, -release * gain * F_old))
+                if s_old >= _MIN_SCRAPE:
+                    j = _splitmix((hbase ^ stream) & _M64) % n_seg
+                    noise.setdefault((mat, "scr"), []).append((j, s_old * ts, -s_old * ts))
         ext_y = None
         if self._ext_port is not None and self._ext_port.HasValue(context):
             ev = self._ext_port.Eval(context)
@@ -932,6 +925,11 @@ class ContactMicrophone(LeafSystem):
                 ext_y = self._external(ev, modes[2 * K : 2 * K + 2 * self._n_ext], seed, block,
                                        dense)
 
+        floor = cfg.noise_floor
+        clip = cfg.clip_level
+        slot = (block % self._R) * N
+        out = discrete_state.get_mutable_vector(self._s_recent).get_mutable_value()[
+            slot : slot + N]  # this block's slot of the ring, written in place
         if events or noise or dense or ext_y is not None or modes.any():
             z = modes[:K] + 1j * modes[K : 2 * K]
             y, z = bank.step(z, events, dense, noise)
@@ -943,20 +941,26 @@ class ContactMicrophone(LeafSystem):
                 y = self._highpass(y, modes[len(modes) - 2 :])
             if cfg.output_gain != 1.0:
                 y *= cfg.output_gain
-        else:  # silence: nothing excites or rings
-            y = np.zeros(N)
-        if cfg.noise_floor > 0:
-            off = _hash(seed, block, 0xF1002) % (_NOISE_TABLE_LEN - N)
-            y += cfg.noise_floor * self._noise[off : off + N]
-        if cfg.clip_level is not None:
-            np.clip(y, -cfg.clip_level, cfg.clip_level, out=y)
-
-        slot = (block % self._R) * N
-        discrete_state.get_mutable_vector(self._s_recent).get_mutable_value()[slot : slot + N] = y
-        count[0] = block + 1
-        self._write_slots(slots, rows)
-        if self._sound_bodies:
-            vstate[:] = self._read_velocities(V)
+            if floor > 0:
+                off = _splitmix((hbase ^ 0xF1002) & _M64) % (_NOISE_TABLE_LEN - N)
+                y += floor * self._noise[off : off + N]
+            if clip is not None:
+                np.minimum(y, clip, out=y)
+                np.maximum(y, -clip, out=y)
+            out[:] = y
+        elif floor > 0:  # silence: nothing excites or rings; only the noise floor
+            off = _splitmix((hbase ^ 0xF1002) & _M64) % (_NOISE_TABLE_LEN - N)
+            np.multiply(self._noise[off : off + N], floor, out=out)
+            if clip is not None and floor * self._noise_max > clip:
+                np.minimum(out, clip, out=out)
+                np.maximum(out, -clip, out=out)
+        else:
+            out[:] = 0.0  # exact silence
+        x[0] = block + 1
+        if rows or tracked:
+            x[1] = self._write_slots(slots, rows, tracked)
+        if V is not None:
+            vstate[:] = self._read_velocities(V, kin)
 
     def _highpass(self, x, hp_state):
         """First-order high-pass y[n] = R (y[n-1] + x[n] - x[n-1]), exact over the block.
@@ -1036,7 +1040,7 @@ class ContactMicrophone(LeafSystem):
 
     # ------------------------------------------------------------------ outputs
     def _calc_audio(self, context, output):
-        count = int(context.get_discrete_state(self._s_count).GetAtIndex(0))
+        count = int(context.get_discrete_state(self._s_state).GetAtIndex(0))
         if count == 0:
             output.SetFromVector(np.zeros(self._N))
             return
@@ -1048,7 +1052,7 @@ class ContactMicrophone(LeafSystem):
         output.SetFromVector(np.concatenate(self.blocks(context))[-self._B :])
 
     def _calc_count(self, context, output):
-        output.SetAtIndex(0, context.get_discrete_state(self._s_count).GetAtIndex(0) * self._N)
+        output.SetAtIndex(0, context.get_discrete_state(self._s_state).GetAtIndex(0) * self._N)
 
 
 def _bidx(i: int):
