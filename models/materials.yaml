@@ -54,3 +54,44 @@ bases:
     plate_stack: wood
     plastic_plate: plastic_plate
     stuffed_toy: stuffed_toy
+pouring:
+  held_cup:  # models/pouring/held_cup.sdf, body held_cup
+    wall_00: plastic_plate
+    wall_01: plastic_plate
+    wall_02: plastic_plate
+    wall_03: plastic_plate
+    wall_04: plastic_plate
+    wall_05: plastic_plate
+    wall_06: plastic_plate
+    wall_07: plastic_plate
+    wall_08: plastic_plate
+    wall_09: plastic_plate
+    wall_10: plastic_plate
+    wall_11: plastic_plate
+    wall_12: plastic_plate
+    wall_13: plastic_plate
+    wall_14: plastic_plate
+    wall_15: plastic_plate
+    bottom: plastic_plate
+  fixed_cup:  # models/pouring/fixed_cup.sdf, body fixed_cup
+    wall_00: plastic_plate
+    wall_01: plastic_plate
+    wall_02: plastic_plate
+    wall_03: plastic_plate
+    wall_04: plastic_plate
+    wall_05: plastic_plate
+    wall_06: plastic_plate
+    wall_07: plastic_plate
+    wall_08: plastic_plate
+    wall_09: plastic_plate
+    wall_10: plastic_plate
+    wall_11: plastic_plate
+    wall_12: plastic_plate
+    wall_13: plastic_plate
+    wall_14: plastic_plate
+    wall_15: plastic_plate
+    bottom: plastic_plate
+  scale:  # models/pouring/scale.sdf, body scale
+    housing: pla
+    plate: steel
+    display: pla

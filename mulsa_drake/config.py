@@ -115,6 +115,103 @@ class PackingParams:
 
 
 @dataclass
+class BeadParams:
+    """The reduced-order bead model of the pouring task (docs/pouring.md)."""
+
+    diameter: float = g.BEAD_DIAMETER  # m
+    bead_mass: float = g.BEAD_MASS  # kg per bead (1.31 mg: 1 mm glass)
+    bulk_density: float = g.BEAD_BULK_DENSITY  # kg/m^3 of the packed beads
+    repose_deg: float = g.BEAD_REPOSE_DEG  # angle of repose of the free surface
+    beverloo_c: float = 0.58  # Beverloo discharge coefficient C
+    beverloo_k: float = 1.4  # Beverloo empty-annulus coefficient k (D_eff - k d)
+    exit_speed_factor: float = 0.5  # stream exit speed = factor * sqrt(g D_eff)
+    update_period: float = 0.01  # s, bead-model step (the microphone's block period)
+    # Sound of the beads landing in the fixed cup (microphone external excitation).
+    impulse_spread: float = 0.3  # relative std of the per-bead impulses
+    body_gain: float = 1.0  # weight on the fixed cup's own modes
+    speed_of_sound: float = 343.0  # m/s, air column c / (4 (L + end_correction r))
+    end_correction: float = 0.61
+    air_column_loss_factor: float = 0.04  # eta of the air-column resonance
+    air_column_gain: float = 30.0  # its amplitude per unit impulse (cup modes: ~10)
+
+    def validate(self) -> None:
+        for name in ("diameter", "bead_mass", "bulk_density", "beverloo_c", "exit_speed_factor",
+                     "update_period", "speed_of_sound"):
+            _check_positive(f"pouring.beads.{name}", getattr(self, name))
+        for name in ("beverloo_k", "impulse_spread", "body_gain", "end_correction", "air_column_gain"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ConfigError(f"pouring.beads.{name} must be a number >= 0, got {v!r}")
+        if not (0 < self.repose_deg < 60):
+            raise ConfigError(f"pouring.beads.repose_deg={self.repose_deg!r} must be in (0, 60) degrees")
+        if not (0 < self.air_column_loss_factor < 2):
+            raise ConfigError(f"pouring.beads.air_column_loss_factor={self.air_column_loss_factor!r} "
+                              "must be in (0, 2)")
+
+
+@dataclass
+class PouringParams:
+    """The pouring task: 1 mm beads from the held cup into the fixed cup on a scale."""
+
+    initial_mass_g: float = 100.0  # g of beads in the held cup at the start (paper: 60 or 100)
+    target_mass_g: float = 40.0  # g to pour into the fixed cup
+    # Actions (x, phi) per 10 Hz tick (authors' code): x 0.5 mm; phi +0.004 (pour) / -0.0012 (back).
+    step_x: float = 0.0005  # m
+    step_phi_plus: float = 0.004  # rad
+    step_phi_minus: float = 0.0012  # rad
+    # Episode start: the held cup tilted (rad about W y, lip towards +x) and short of the
+    # fixed cup along x; uniform in these ranges.
+    start_tilt_deg_range: list[float] = field(default_factory=lambda: [37.0, 40.0])
+    start_offset_range: list[float] = field(default_factory=lambda: [-0.025, -0.010])  # m along W x
+    # Test trials: the fixed cup (with its scale) shifted along W x by +-U(range) m.
+    test_trial: bool = False
+    test_shift_range: list[float] = field(default_factory=lambda: [0.005, 0.015])
+    # Electronic scale under the fixed cup: first-order lag and display resolution.
+    scale_lag: float = 0.4  # s, time constant
+    scale_resolution: float = 0.1  # g
+    # The held cup's mass and centre of mass follow the bead model at this rate.
+    mass_update_rate_hz: float = 50.0
+    # End of an episode: no bead left the cup or was in flight for settle_time, and the
+    # cup is tilted back return_margin_deg below the tilt at which flow would start again.
+    settle_time: float = 0.5  # s
+    return_margin_deg: float = 1.0
+    success_tolerance: float = 2.0  # g: |poured - target| within this counts as success
+    time_limit: float = 60.0  # s of simulated time
+    slip_limit: float = 0.012  # m the cup may slide in the grasp before it counts as dropped
+    beads: BeadParams = field(default_factory=BeadParams)
+
+    @property
+    def capacity(self) -> float:
+        """Bead mass (g) that fills the held cup to its rim."""
+        return g.cup_capacity_g(g.HELD_CUP_RADIUS, g.HELD_CUP_HEIGHT)
+
+    def validate(self) -> None:
+        cap = self.capacity
+        m0 = self.initial_mass_g
+        if not (isinstance(m0, (int, float)) and math.isfinite(m0) and 0 < m0 <= cap):
+            raise ConfigError(f"pouring.initial_mass_g={m0!r} g is out of range: allowed (0, {cap:.1f}] g "
+                              f"({cap:.1f} g fill the held cup to its rim)")
+        t = self.target_mass_g
+        if not (isinstance(t, (int, float)) and math.isfinite(t) and 0 < t <= m0):
+            raise ConfigError(f"pouring.target_mass_g={t!r} g is out of range: allowed (0, {m0:g}] g "
+                              "(at most the initial mass)")
+        fixed_cap = g.cup_capacity_g(g.FIXED_CUP_RADIUS, g.FIXED_CUP_HEIGHT)
+        if t > fixed_cap:
+            raise ConfigError(f"pouring.target_mass_g={t!r} g exceeds the fixed cup's capacity {fixed_cap:.1f} g")
+        for name in ("step_x", "step_phi_plus", "step_phi_minus", "scale_lag", "scale_resolution",
+                     "mass_update_rate_hz", "settle_time", "success_tolerance", "time_limit", "slip_limit"):
+            _check_positive(f"pouring.{name}", getattr(self, name))
+        for name, lo, hi in (("start_tilt_deg_range", 0.0, 80.0), ("start_offset_range", -0.05, 0.05),
+                             ("test_shift_range", 0.0, 0.03)):
+            r = getattr(self, name)
+            if len(r) != 2 or not (lo <= r[0] <= r[1] <= hi):
+                raise ConfigError(f"pouring.{name}={r!r} must be [low, high] with {lo} <= low <= high <= {hi}")
+        if self.return_margin_deg < 0:
+            raise ConfigError(f"pouring.return_margin_deg={self.return_margin_deg!r} must be >= 0")
+        self.beads.validate()
+
+
+@dataclass
 class GelSightParams:
     """The two fingertip GelSight sensors (``gelsight_left``, ``gelsight_right``)."""
 
@@ -166,6 +263,7 @@ class Scenario:
     microphone: MicrophoneParams = field(default_factory=MicrophoneParams)
     recording: RecordingParams = field(default_factory=RecordingParams)
     packing: PackingParams = field(default_factory=PackingParams)
+    pouring: PouringParams = field(default_factory=PouringParams)
     policy_rate_hz: float = 10.0
 
     def validate(self) -> "Scenario":
@@ -184,6 +282,7 @@ class Scenario:
                     f"recording.tactile_image_hz={self.recording.tactile_image_hz} must divide the GelSight rate "
                     f"{self.gelsight.sensor.update_rate_hz} Hz")
         self.packing.validate()
+        self.pouring.validate()
         _check_positive("policy_rate_hz", self.policy_rate_hz)
         return self
 

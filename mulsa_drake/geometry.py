@@ -93,7 +93,7 @@ PRINTED_BASES = PACKING_BASES[:4]
 
 @dataclass(frozen=True)
 class Box:
-    """An axis-aligned (or pitched) box in frame B: centre, full size, pitch about y."""
+    """A box in frame B: centre, full size, pitch about y and yaw about z."""
 
     name: str
     center: tuple[float, float, float]
@@ -101,6 +101,7 @@ class Box:
     material: str = "pla"
     pitch: float = 0.0
     color: tuple[float, float, float, float] = (0.85, 0.85, 0.80, 1.0)
+    yaw: float = 0.0  # about z, applied after the pitch (SDF roll-pitch-yaw)
 
 
 def _span_box(name, x0, x1, y0, y1, z0, z1, **kw) -> Box:
@@ -205,3 +206,64 @@ def real_objects_boxes() -> list[Box]:
         _span_box("stuffed_toy", -hx, 0.038, -hy, -0.012, -0.085, -0.040, material="stuffed_toy",
                   color=(0.85, 0.45, 0.50, 1.0)),
     ]
+
+
+# --- Pouring: two cylinder cups, 1 mm beads, an electronic scale ------------------------
+# Frames: O the held cup (origin at the centre of its inner bottom, +z its axis, +x
+# towards the pouring lip), F the fixed cup (same convention), S the scale (origin at
+# the centre of its weighing plate's top). The cups are 16-sided thin-walled prisms
+# (walls of boxes around the axis plus a bottom disc); the bead model treats their
+# inside as a cylinder of the inner (apothem) radius.
+CUP_SIDES = 16
+CUP_WALL = 0.002  # wall thickness
+CUP_BOTTOM = 0.003  # bottom thickness
+HELD_CUP_RADIUS = 0.028  # inner radius (apothem of the inner walls)
+HELD_CUP_HEIGHT = 0.040  # inner depth: rim this far above the inner bottom
+HELD_CUP_MASS = 0.030  # kg, the empty cup
+FIXED_CUP_RADIUS = 0.024
+FIXED_CUP_HEIGHT = 0.080
+FIXED_CUP_MASS = 0.040
+# The grasp: the TCP lies HELD_GRASP_BELOW_RIM below the rim, HELD_GRASP_BEHIND_AXIS behind
+# the axis (away from the lip), and the approach axis (TCP +z) points HELD_GRASP_DIP below
+# the cup's horizontal towards the lip, so the hand body clears the back of the rim.
+HELD_GRASP_BELOW_RIM = 0.008
+HELD_GRASP_BEHIND_AXIS = 0.006
+HELD_GRASP_DIP = math.radians(15.0)
+# The held cup's two gripped walls (facing +-y) stand this much proud of the others (a
+# flat grip band), so each pad touches one flat face only (SAP cost grows with faces).
+HELD_GRIP_PROUD = 0.0015
+SCALE_SIZE = (0.14, 0.14, 0.030)  # the scale body (x, y, height); weighing plate on top
+SCALE_POSITION_W = (0.50, 0.0)  # nominal ("training") position of the scale and cup axis
+POUR_TCP_HEIGHT = 0.160  # z of the TCP in W during pouring (no z action)
+# 1 mm glass beads (FACTS.md): 1.31 mg each, bulk density of a random packing.
+BEAD_DIAMETER = 0.001
+BEAD_MASS = 1.31e-6  # kg
+BEAD_BULK_DENSITY = 1500.0  # kg/m^3 (particle 2500 x packing fraction 0.6)
+BEAD_REPOSE_DEG = 24.0  # angle of repose of glass beads
+
+
+def cup_capacity_g(radius: float, height: float) -> float:
+    """Bead mass (g) that fills a cup of this inner radius and depth to the rim."""
+    return 1000.0 * BEAD_BULK_DENSITY * math.pi * radius * radius * height
+
+
+def cup_boxes(radius: float, height: float, *, material: str = "plastic_plate",
+              color: tuple[float, float, float, float] = (0.95, 0.95, 0.95, 1.0),
+              grip_proud: float = 0.0) -> list[Box]:
+    """The walls of a cup (frame at the inner bottom centre): CUP_SIDES boxes around +z.
+
+    Wall k faces azimuth 2 pi k / CUP_SIDES (k = 0 at +x, the pouring lip; k = 4 and 12
+    at +y / -y, where the gel pads grip; those two are ``grip_proud`` thicker outwards).
+    Inner faces at ``radius`` (the apothem); each wall is wide enough to close the outer
+    corners. The bottom is a disc (see ``modelgen``), not a box.
+    """
+    t = CUP_WALL
+    width = 2.0 * (radius + t) * math.tan(math.pi / CUP_SIDES)
+    out = []
+    for k in range(CUP_SIDES):
+        a = 2.0 * math.pi * k / CUP_SIDES
+        tk = t + (grip_proud if k in (CUP_SIDES // 4, 3 * CUP_SIDES // 4) else 0.0)
+        c = radius + tk / 2
+        out.append(Box(f"wall_{k:02d}", (c * math.cos(a), c * math.sin(a), height / 2),
+                       (tk, width, height), material=material, color=color, yaw=a))
+    return out

@@ -36,6 +36,16 @@ outputs
   ``microphone.sample_count``      (1,) samples synthesised so far
   ``object.force_W``               (3,) N, contact force of the scene on the held object
                                    (what the grasp feels beyond the object's weight; privileged)
+pouring only (mulsa_drake.tasks.pouring / .beads)
+  ``scale.mass_g``                 (1,) g, the scale under the fixed cup (0.1 g, first-order lag)
+  ``beads.held_g``                 (1,) g of beads in the held cup (privileged, as the rest)
+  ``beads.in_flight_g``            (1,) g falling between the cups
+  ``beads.landed_g``               (1,) g in the fixed cup
+  ``beads.spilled_g``              (1,) g that missed the fixed cup
+  ``beads.outflow_g_per_s``        (1,) g/s leaving the held cup
+  ``beads.landing_flow_g_per_s``   (1,) g/s landing in the fixed cup
+  ``beads.tilt``                   (1,) rad, the held cup's axis from the vertical
+  ``beads.excitation``             (8,) the bead sound fed to ``microphone.external_excitation``
   ``plant.contact_results``        ContactResults (privileged, for analysis and sensors)
   ``plant.body_poses``             body poses (privileged)
   ``plant.state``                  full plant state (privileged)
@@ -168,7 +178,10 @@ def _task_module(task: str):
     if task == "packing":
         from mulsa_drake.tasks import packing
         return packing
-    raise ValueError(f"task {task!r} has no scene yet; allowed: packing")
+    if task == "pouring":
+        from mulsa_drake.tasks import pouring
+        return pouring
+    raise ValueError(f"task {task!r} has no scene yet; allowed: packing, pouring")
 
 
 def build_station(scenario: Scenario, *, meshcat: Meshcat | None = None) -> Station:

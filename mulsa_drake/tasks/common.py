@@ -150,8 +150,13 @@ class EpisodeLoop:
         ``on_tick(context)`` is called after every policy tick; ``observers`` is a
         sequence of ``(rate_hz, callback(context))`` called at each multiple of
         1/rate_hz (after that instant's events, so sensors sampled then are fresh),
-        e.g. to record 30 Hz tactile frames.
+        e.g. to record 30 Hz tactile frames. A task may add its own with
+        ``task.observers(station)`` (same pairs, called first at each instant), e.g. to
+        write plant parameters that follow a task model (pouring: the held cup's mass).
         """
+        task_observers = getattr(self.task, "observers", None)
+        if task_observers is not None:
+            observers = list(task_observers(self.station)) + list(observers)
         self.context.SetTime(0.0)
         self.diagram.SetDefaultContext(self.context)
         start = self.task.reset(self.station, self.context, seed)
@@ -197,7 +202,9 @@ class EpisodeLoop:
                 on_tick(self.context)
             outcome = self.task.check(self.station, self.context)
             if outcome is None and t >= limit - 1e-9:
-                outcome = Outcome(False, "timeout")
+                measure = getattr(self.task, "measure", None)
+                outcome = Outcome(False, "timeout",
+                                  info=measure(self.station, self.context) if measure is not None else {})
         outcome.sim_time = self.context.get_time()
         outcome.wall_time = time.perf_counter() - wall0
         outcome.info.update(start)
