@@ -87,14 +87,17 @@ def rtf(with_sensor, sim_s, cfg):
 
 
 def _stage_stats(sensor, sctx, reps):
-    """Median stage times (ms), best total (ms) of `reps` renders from the current inputs."""
+    """Median stage times and total (ms, wall clock), the median CPU time of this thread
+    ('cpu', ms: not inflated when other jobs preempt the process) and the best total (ms) of
+    `reps` full frames (image and pressure map included) from the current inputs."""
     for _ in range(20):  # warm-up
         sensor.render_timed(sctx, {})
-    per = {k: [] for k in (*STAGES, "total")}
+    per = {k: [] for k in (*STAGES, "total", "cpu")}
     for _ in range(reps):
         tm = {}
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         sensor.render_timed(sctx, tm)
+        per["cpu"].append(time.thread_time() - c0)
         per["total"].append(time.perf_counter() - t0)
         for k in STAGES:
             per[k].append(tm.get(k, 0.0))
@@ -130,8 +133,9 @@ def station_frame_timing(base, reps):
 
 
 def _timed_sensors(station):
-    """Wraps each GelSight sensor's contact extraction and rendering to accumulate their wall
-    time; returns the accumulator [seconds, frames]."""
+    """Wraps each GelSight sensor's contact extraction and rendering to accumulate their CPU
+    time (this thread's, so time-slicing by other jobs is not counted); returns the
+    accumulator [seconds, frames]."""
     acc = [0.0, 0]
     for side in ("left", "right"):
         sensor = station.systems.get(f"gelsight_{side}")
@@ -140,15 +144,15 @@ def _timed_sensors(station):
         extract, render = sensor.pad_contacts, sensor.renderer.render
 
         def timed_extract(context, _f=extract):
-            t0 = time.perf_counter()
+            t0 = time.thread_time()
             out = _f(context)
-            acc[0] += time.perf_counter() - t0
+            acc[0] += time.thread_time() - t0
             return out
 
         def timed_render(*a, _f=render, **kw):
-            t0 = time.perf_counter()
+            t0 = time.thread_time()
             out = _f(*a, **kw)
-            acc[0] += time.perf_counter() - t0
+            acc[0] += time.thread_time() - t0
             acc[1] += 1
             return out
 
@@ -156,8 +160,31 @@ def _timed_sensors(station):
     return acc
 
 
-def station_episode(base, seed, gelsight):
-    """One scripted-expert episode: (outcome, wall s, sensor s, pad-frames)."""
+def _read_every_sample(loop, station, acc):
+    """Simulator monitor that reads each new sample of both pads (image, pressure map,
+    markers, as a 30 Hz recorder would); the reading time is added to the sensor time."""
+    from pydrake.systems.framework import EventStatus
+
+    sensors = [station.systems[f"gelsight_{s}"] for s in ("left", "right")]
+    last = {}
+
+    def monitor(root_context):
+        for sensor in sensors:
+            frame = sensor.get_frame(sensor.GetMyContextFromRoot(root_context))
+            if last.get(id(sensor)) != frame.sample_index:
+                last[id(sensor)] = frame.sample_index
+                t0 = time.thread_time()
+                _ = frame.image, frame.pressure, frame.markers
+                acc[0] += time.thread_time() - t0
+        return EventStatus.Succeeded()
+
+    loop.simulator.set_monitor(monitor)
+
+
+def station_episode(base, seed, gelsight, read=False):
+    """One scripted-expert episode: (outcome, wall s, CPU s, sensor CPU s, pad-frames).
+    `read`: every sample's image, pressure map and markers are read (see _read_every_sample);
+    otherwise nothing reads the tactile outputs (the expert does not)."""
     from mulsa_drake.episodes import expert_for, task_for
     from mulsa_drake.station import build_station
     from mulsa_drake.tasks.common import EpisodeLoop
@@ -166,28 +193,39 @@ def station_episode(base, seed, gelsight):
     st = build_station(sc)
     acc = _timed_sensors(st)
     loop = EpisodeLoop(st, expert_for(st), task_for(sc))
-    t0 = time.perf_counter()
+    if gelsight and read:
+        _read_every_sample(loop, st, acc)
+    t0, c0 = time.perf_counter(), time.process_time()
     out = loop.run(seed)
-    return out, time.perf_counter() - t0, acc[0], acc[1]
+    return out, time.perf_counter() - t0, time.process_time() - c0, acc[0], acc[1]
 
 
 def station_rtf_table(base, seed, reps):
     print(f"\nPacking station, one scripted-expert episode ({base}, seed {seed}), camera and "
-          "microphone off; GelSight off / both pads at 30 Hz, alternating")
-    print("| run | GelSight | outcome | sim s | wall s | RTF | pad-frames | sensor s | "
-          "sensor ms per pad-frame |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
-    best = {False: 0.0, True: 0.0}
+          "microphone off; GelSight off / both pads at 30 Hz, alternating. RTF = simulated s "
+          "per wall s; RTF(CPU) = simulated s per CPU s of this process (not inflated when "
+          "other jobs share the cores)")
+    print("| run | GelSight | outcome | sim s | wall s | RTF | CPU s | RTF (CPU) | pad-frames "
+          "| sensor CPU s | sensor ms per pad-frame |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    modes = {"off": (False, False), "30 Hz, not read": (True, False),
+             "30 Hz, every sample read": (True, True)}
+    best = {(m, k): 0.0 for m in modes for k in ("wall", "cpu")}
     for rep in range(reps):
-        for on in (False, True):
-            out, wall, sens, n = station_episode(base, seed, on)
-            rtf = out.sim_time / wall
-            best[on] = max(best[on], rtf)
+        for mode, (on, read) in modes.items():
+            out, wall, cpu, sens, n = station_episode(base, seed, on, read)
+            rtf, rtf_cpu = out.sim_time / wall, out.sim_time / cpu
+            best[(mode, "wall")] = max(best[(mode, "wall")], rtf)
+            best[(mode, "cpu")] = max(best[(mode, "cpu")], rtf_cpu)
             per = f"{sens / n * 1e3:.2f}" if n else "-"
-            print(f"| {rep} | {'30 Hz' if on else 'off'} | {out.reason} | {out.sim_time:.1f} | "
-                  f"{wall:.1f} | {rtf:.2f} | {n} | {sens:.2f} | {per} |", flush=True)
-    loss = 1.0 - best[True] / best[False]
-    print(f"best RTF: off {best[False]:.2f}, on {best[True]:.2f}: loss {100 * loss:.1f} %")
+            print(f"| {rep} | {mode} | {out.reason} | {out.sim_time:.1f} | "
+                  f"{wall:.1f} | {rtf:.2f} | {cpu:.1f} | {rtf_cpu:.2f} | {n} | {sens:.2f} | "
+                  f"{per} |", flush=True)
+    for k in ("wall", "cpu"):
+        off = best[("off", k)]
+        losses = ", ".join(f"{m} {best[(m, k)]:.2f} (loss {100 * (1 - best[(m, k)] / off):.1f} %)"
+                           for m in modes if m != "off")
+        print(f"best RTF ({k}): off {off:.2f}; {losses}")
 
 
 def main():
@@ -201,6 +239,7 @@ def main():
     print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     reps = 50 if args.quick else 300
     if args.skip_small:
+        _header(reps)
         _station_rows(args.base, reps)
         station_rtf_table(args.base, 0, 1 if args.quick else 2)
         print(f"numpy {np.__version__}, opencv {cv2.__version__}")
@@ -212,14 +251,13 @@ def main():
                                    **base)),
         ("400x300 s=1", GelSightConfig(internal_scale=1, **base)),
     ]
-    print("GelSight frame cost (ms per frame per pad, median of %d; one core)" % reps)
-    print(f"{'image':12s} {'contact':9s} {'verts':>5s} {'extract':>8s} {'raster':>8s} "
-          f"{'shading':>8s} {'total':>8s} {'best':>7s} {'no-contact':>10s}")
+    _header(reps)
     for label, cfg in sizes:
         for ind in ("cylinder", "sphere", "plate"):
             nv, med, best, idle = frame_timing(ind, cfg, reps)
             print(f"{label:12s} {ind:9s} {nv:5d} {med['extract']:8.3f} {med['rasterise']:8.3f} "
-                  f"{med['shading']:8.3f} {med['total']:8.3f} {best:7.3f} {idle:10.3f}")
+                  f"{med['shading']:8.3f} {med['total']:8.3f} {med['cpu']:8.3f} {best:7.3f} "
+                  f"{idle:10.3f}")
     _station_rows(args.base, reps)
     sim_s = 1.0 if args.quick else 3.0
     print(f"\nReal-time factor, pad + cylinder pressed by 5 N, SAP 2 ms, {sim_s:g} s simulated")
@@ -240,11 +278,18 @@ def main():
     print(f"numpy {np.__version__}, opencv {cv2.__version__}")
 
 
+def _header(reps):
+    print("GelSight frame cost (ms per full frame per pad, median of %d; one core; shading "
+          "includes the image and the full-resolution pressure map)" % reps)
+    print(f"{'image':12s} {'contact':9s} {'verts':>5s} {'extract':>8s} {'raster':>8s} "
+          f"{'shading':>8s} {'total':>8s} {'CPU':>8s} {'best':>7s} {'no-contact':>10s}")
+
+
 def _station_rows(base, reps):
     nv, med, best = station_frame_timing(base, reps)
     print(f"{'400x300':12s} {'station':9s} {nv:5d} {med['extract']:8.3f} {med['rasterise']:8.3f} "
-          f"{med['shading']:8.3f} {med['total']:8.3f} {best:7.3f} {'-':>10s}   "
-          "(peg in the Panda's grasp, 20 N)")
+          f"{med['shading']:8.3f} {med['total']:8.3f} {med['cpu']:8.3f} {best:7.3f} {'-':>10s}"
+          "   (peg in the Panda's grasp, 20 N)")
 
 
 if __name__ == "__main__":

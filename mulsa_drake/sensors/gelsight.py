@@ -104,8 +104,15 @@ def _surface_arrays(surface):
 
 def _to_S(R_SW: np.ndarray, p_WSo: np.ndarray, torque_W, force_W, p_WAp) -> np.ndarray:
     """Shifts a spatial force applied at point Ap (in W) to So and re-expresses it in S."""
-    tau_So_W = np.asarray(torque_W) + np.cross(np.asarray(p_WAp) - p_WSo, force_W)
-    return np.concatenate([R_SW @ tau_So_W, R_SW @ np.asarray(force_W)])
+    r = np.asarray(p_WAp) - p_WSo
+    f = np.asarray(force_W)
+    tau_So_W = np.asarray(torque_W) + np.array([r[1] * f[2] - r[2] * f[1],
+                                                r[2] * f[0] - r[0] * f[2],
+                                                r[0] * f[1] - r[1] * f[0]])
+    out = np.empty(6)
+    out[:3] = R_SW @ tau_So_W
+    out[3:] = R_SW @ f
+    return out
 
 
 def extract_pad_contacts(contact_results, pad_geometry_id, X_WS: RigidTransform
@@ -243,14 +250,16 @@ class GelSightSensor(LeafSystem):
 
     def render_timed(self, context, timings: dict) -> GelSightFrame:
         """Renders a frame from the current inputs, accumulating stage times in `timings`
-        ('extract', 'rasterise', 'shading' (incl. the full-resolution pressure map), seconds).
-        For benchmarks; the periodic update does the same work untimed."""
+        ('extract', 'rasterise', 'shading' (incl. the RGB image and the full-resolution
+        pressure map, which a sample otherwise makes on first use), seconds). For benchmarks;
+        the periodic update does the same work untimed."""
         t0 = time.perf_counter()
         contacts = self.pad_contacts(context)
         timings["extract"] = timings.get("extract", 0.0) + time.perf_counter() - t0
         t = context.get_time()
         frame = self.renderer.render(contacts, int(round(t / self._period)), t, timings)
         t1 = time.perf_counter()
+        _ = frame.image
         _ = frame.pressure
         timings["shading"] = timings.get("shading", 0.0) + time.perf_counter() - t1
         return frame

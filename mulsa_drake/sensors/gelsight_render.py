@@ -26,6 +26,7 @@ __all__ = [
     "GelSightFrame",
     "GelSightRenderer",
     "PadContact",
+    "SampleFields",
     "pressure_heatmap",
     "rasterize_linear",
     "tactile_difference_image",
@@ -209,35 +210,95 @@ class _Immutable:
 
 
 @dataclass(frozen=True, eq=False)
-class GelSightFrame(_Immutable):
-    """One sample of the sensor (what the output ports expose). Arrays are read-only."""
+class SampleFields(_Immutable):
+    """What a contact sample renders to, apart from its wrench (see GelSightFrame)."""
 
-    image: np.ndarray
-    """(H, W, 3) uint8 RGB tactile image."""
     pressure_coarse: np.ndarray
     """(H / s, W / s) float32 contact pressure, Pa, on the internal grid (s = pressure_scale)."""
     markers: np.ndarray
     """(rows, cols, 3) float64 marker displacement [u_x, u_y, u_z] in S, mm (u_z < 0: in)."""
+    image_source: object
+    """The (H, W, 3) uint8 image, or a callable with no arguments that renders it."""
+    num_contacts: int = 0
+    pressure_force_n: float = 0.0
+    max_indentation_mm: float = 0.0
+    indentation_ratio: float = float("nan")
+    field_force_ratio: float = float("nan")
+
+
+@dataclass(frozen=True, eq=False)
+class GelSightFrame(_Immutable):
+    """One sample of the sensor (what the output ports expose). Arrays are read-only.
+
+    A sample stores the pad's contacts (and its net wrench) when it is taken; the pressure
+    field, the markers, the RGB image and the full-resolution pressure map are computed on
+    first use (e.g. when an output port is evaluated) and then kept, so a sample nobody
+    looks at costs only the contact extraction. They depend only on the sample (its contacts,
+    the configuration and the sample index), not on when they are computed."""
+
     wrench: np.ndarray
     """(6,) net spatial force on the pad at So in S: [torque (N m); force (N)]."""
     sample_index: int = -1
     time: float = float("nan")
-    num_contacts: int = 0
-    pressure_force_n: float = 0.0
-    """Integral of the pressure map over the image, N."""
-    max_indentation_mm: float = 0.0
-    """Peak (unblurred) indentation used for shading, mm."""
-    indentation_ratio: float = float("nan")
-    """Cross-check: sum(p H / E) / sum(geometric depth) over pressed surface vertices."""
-    field_force_ratio: float = float("nan")
-    """Integral of the reported hydroelastic pressure field / solver normal force (all patches)."""
     pressure_scale: int = 1
     """Image pixels per internal-grid pixel (GelSightConfig.internal_scale)."""
+    fields_source: object = None
+    """A SampleFields, or a callable with no arguments that computes it."""
+
+    @functools.cached_property
+    def fields(self) -> SampleFields:
+        src = self.fields_source
+        return src() if callable(src) else src
+
+    @property
+    def pressure_coarse(self) -> np.ndarray:
+        """(H / s, W / s) float32 contact pressure, Pa, on the internal grid."""
+        return self.fields.pressure_coarse
+
+    @property
+    def markers(self) -> np.ndarray:
+        """(rows, cols, 3) float64 marker displacement [u_x, u_y, u_z] in S, mm (u_z < 0:
+        pressed in)."""
+        return self.fields.markers
+
+    @property
+    def num_contacts(self) -> int:
+        """Contact patches that pressed the pad."""
+        return self.fields.num_contacts
+
+    @property
+    def pressure_force_n(self) -> float:
+        """Integral of the pressure map over the image, N."""
+        return self.fields.pressure_force_n
+
+    @property
+    def max_indentation_mm(self) -> float:
+        """Peak (unblurred) indentation used for shading, mm."""
+        return self.fields.max_indentation_mm
+
+    @property
+    def indentation_ratio(self) -> float:
+        """Cross-check: sum(p H / E) / sum(geometric depth) over pressed surface vertices."""
+        return self.fields.indentation_ratio
+
+    @property
+    def field_force_ratio(self) -> float:
+        """Integral of the reported hydroelastic pressure field / solver normal force (all
+        patches)."""
+        return self.fields.field_force_ratio
+
+    @functools.cached_property
+    def image(self) -> np.ndarray:
+        """(H, W, 3) uint8 RGB tactile image."""
+        src = self.fields.image_source
+        img = src() if callable(src) else src
+        img.setflags(write=False)
+        return img
 
     @functools.cached_property
     def pressure(self) -> np.ndarray:
         """(H, W) float32 contact pressure, Pa, on the image grid: the internal grid upsampled
-        bilinearly (computed on first use, e.g. when the pressure_map port is evaluated)."""
+        bilinearly."""
         s, pc = self.pressure_scale, self.pressure_coarse
         if s == 1:
             return pc
@@ -375,6 +436,7 @@ class GelSightRenderer:
         self.marker_rest_mm = np.stack([gx, gy], axis=-1)
         self._make_stamps(cfg.marker_radius_mm / cfg.pixel_size_mm)
         self._zero_markers = np.zeros((cfg.marker_rows, cfg.marker_cols, 3))
+        self._zero_markers.setflags(write=False)
         # cv2.remap maps (coarse-pixel coordinates) of the marker rest positions.
         rest = self.marker_rest_mm.reshape(1, -1, 2) * 1e-3 / self.pc_m
         self._marker_map_x = (rest[..., 0] + self.Wc / 2.0 - 0.5).astype(np.float32)
@@ -514,17 +576,18 @@ class GelSightRenderer:
         return cv2.add(img16, noise, dtype=cv2.CV_8U)
 
     # ----------------------------------------------------------------------------- render
+    def _no_contact_fields(self, sample_index: int) -> SampleFields:
+        img = functools.partial(self._compose, self._ref16, self._noise_window(sample_index))
+        return SampleFields(pressure_coarse=self._zero_pressure, markers=self._zero_markers,
+                            image_source=img)
+
     def no_contact_frame(self, sample_index: int = 0, t: float = float("nan"),
                          wrench: np.ndarray | None = None) -> GelSightFrame:
-        img = self._compose(self._ref16, self._noise_window(sample_index))
-        img.setflags(write=False)
-        m = self._zero_markers.copy()
-        m.setflags(write=False)
         w = np.zeros(6) if wrench is None else np.asarray(wrench, float).copy()
         w.setflags(write=False)
-        return GelSightFrame(image=img, pressure_coarse=self._zero_pressure,
-                             pressure_scale=self.s, markers=m, wrench=w,
-                             sample_index=int(sample_index), time=t)
+        return GelSightFrame(wrench=w, sample_index=int(sample_index), time=t,
+                             pressure_scale=self.s,
+                             fields_source=self._no_contact_fields(sample_index))
 
     def _contact_fields(self, contacts: list[PadContact]):
         """Rasterises all patches: returns per-contact pressure (n, Hc, Wc), geometric depth
@@ -627,14 +690,28 @@ class GelSightRenderer:
 
     def render(self, contacts: list[PadContact], sample_index: int = 0,
                t: float = float("nan"), timings: dict | None = None) -> GelSightFrame:
-        """Renders one frame. `timings` (optional) accumulates seconds under 'rasterise' and
-        'shading'."""
-        cfg = self.config
+        """One frame of `contacts`: the wrench now, everything else on first use (see
+        GelSightFrame). With `timings` the contact fields and markers are computed now and
+        their seconds accumulated under 'rasterise' (contact fields) and 'shading' (shear,
+        spreading, markers); the image is then made on first use."""
         wrench = np.zeros(6)
         for c in contacts:
             wrench += c.F_So_S
+        wrench.setflags(write=False)
+        k = int(sample_index)
         if not contacts:
-            return self.no_contact_frame(sample_index, t, wrench)
+            fields = self._no_contact_fields(k)
+        elif timings is not None:
+            fields = self.sample_fields(contacts, k, timings)
+        else:
+            fields = functools.partial(self.sample_fields, list(contacts), k)
+        return GelSightFrame(wrench=wrench, sample_index=k, time=t, pressure_scale=self.s,
+                             fields_source=fields)
+
+    def sample_fields(self, contacts: list[PadContact], sample_index: int,
+                      timings: dict | None = None) -> SampleFields:
+        """Pressure field, markers, diagnostics and the (deferred) image of one sample."""
+        cfg = self.config
         t0 = time.perf_counter()
         press, depth_geo, sum_dp, sum_dg, field_ratio = self._contact_fields(contacts)
         p_tot = press.sum(axis=0)
@@ -644,10 +721,9 @@ class GelSightRenderer:
             delta = depth_geo
         t1 = time.perf_counter()
         if float(p_tot.max(initial=0.0)) <= 0.0:
-            frame = self.no_contact_frame(sample_index, t, wrench)
             if timings is not None:
                 timings["rasterise"] = timings.get("rasterise", 0.0) + t1 - t0
-            return frame
+            return self._no_contact_fields(sample_index)
         # Elastomer spreading of indentation and shear displacement (one 3-channel blur).
         np.minimum(delta, np.float32(cfg.gel_thickness_m), out=delta)  # gel bottoms out
         tau = self._shear_field(contacts, press, p_tot)
@@ -662,6 +738,23 @@ class GelSightRenderer:
                       borderMode=cv2.BORDER_CONSTANT)[0].astype(np.float64)
         m[:, 2] *= -1.0
         markers = (m * 1e3).reshape(cfg.marker_rows, cfg.marker_cols, 3)
+        markers.setflags(write=False)
+        p_tot.setflags(write=False)
+        t2 = time.perf_counter()
+        if timings is not None:
+            timings["rasterise"] = timings.get("rasterise", 0.0) + t1 - t0
+            timings["shading"] = timings.get("shading", 0.0) + t2 - t1
+        return SampleFields(
+            pressure_coarse=p_tot, markers=markers,
+            image_source=functools.partial(self._shade, d_b, markers, int(sample_index)),
+            num_contacts=len(contacts), pressure_force_n=float(p_tot.sum()) * self.area_c,
+            max_indentation_mm=float(delta.max()) * 1e3,
+            indentation_ratio=(sum_dp / sum_dg) if sum_dg > 0 else float("nan"),
+            field_force_ratio=field_ratio)
+
+    def _shade(self, d_b: np.ndarray, markers: np.ndarray, sample_index: int) -> np.ndarray:
+        """The RGB image of a contact sample from its blurred indentation (internal grid) and
+        marker displacements."""
         # Shading: normals of the indented surface z_S = -delta(x, y) from the height-map
         # gradient; Lambertian lights at grazing elevation on the camera side (see docs).
         inv2h = 1.0 / (2.0 * self.pc_m)
@@ -676,21 +769,7 @@ class GelSightRenderer:
         cos_inc -= np.float32(self._sin_el)
         delta_rgb = cv2.transform(cos_inc, self._color_mat_t)  # (Hc, Wc, 3) image levels
         d16 = np.rint(delta_rgb).astype(np.int16)
-        img = self._compose_contact(d16, markers, sample_index)
-        t2 = time.perf_counter()
-        if timings is not None:
-            timings["rasterise"] = timings.get("rasterise", 0.0) + t1 - t0
-            timings["shading"] = timings.get("shading", 0.0) + t2 - t1
-        for a in (img, p_tot, markers, wrench):
-            a.setflags(write=False)
-        return GelSightFrame(
-            image=img, pressure_coarse=p_tot, pressure_scale=self.s, markers=markers,
-            wrench=wrench,
-            sample_index=int(sample_index), time=t, num_contacts=len(contacts),
-            pressure_force_n=float(p_tot.sum()) * self.area_c,
-            max_indentation_mm=float(delta.max()) * 1e3,
-            indentation_ratio=(sum_dp / sum_dg) if sum_dg > 0 else float("nan"),
-            field_force_ratio=field_ratio)
+        return self._compose_contact(d16, markers, sample_index)
 
 
 # --------------------------------------------------------------------------------- helpers

@@ -1,0 +1,505 @@
+"""GelSight in the packing station: what the two pads feel on the real bumps (GelSight issue).
+
+Every episode here is a short push in the full station (Panda, gel pads, peg held by friction,
+SAP at 2 ms, both sensors at 30 Hz): the peg starts 1-3 mm above the bump (the start offset in
+x and y is drawn from the seed), stands still for 0.5 s (the sensor sample at 0.5 s is the
+episode's reference, like the first frame of the learning pipeline), then descends at 0.5 mm
+per 10 Hz tick until the contact has built up. Every sensor sample (30 Hz) is read from the
+station's exported ports by an episode observer, right after it is taken; the pose of the peg
+in the grasp comes from the plant at the same instant.
+
+The grasp starts at its settled finger opening (measured once per module by holding the peg
+still for 5 s). From the task's own start (1 mm preload) the fingers keep closing for seconds
+at a constant 20 N, and the pressure stripe widens (peak pressure 157 kPa at 0.1 s, 129 kPa
+after 6 s); that drift would swamp the small changes the bumps make (see docs/gelsight.md,
+"In the packing station").
+
+The "load" a pad set feels is the sensor's own reading: the change of the force along the
+finger (x_S) summed over both pads' ``contact_wrench``, i.e. how much of the peg's support the
+grasp hands over to the bump.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+import pytest
+from pydrake.common.eigen_geometry import AngleAxis
+from pydrake.math import RigidTransform
+
+from mulsa_drake import geometry as g
+from mulsa_drake.config import Scenario
+from mulsa_drake.policies import ActionSequencePolicy
+from mulsa_drake.sensors.gelsight_render import tactile_difference_image
+from mulsa_drake.station import build_station
+from mulsa_drake.tasks import packing
+from mulsa_drake.tasks.common import EpisodeLoop, Outcome
+
+SIDES = ("left", "right")
+SETTLE_TICKS = 5  # policy ticks (0.5 s) standing still before the descent
+TACTILE_INPUT_WH = (80, 60)  # the authors' tactile input size (FACTS.md): compare what a policy sees
+
+
+def _scenario(base: str) -> Scenario:
+    sc = Scenario()
+    sc.packing.base = base
+    sc.camera.enabled = False
+    sc.microphone.enabled = False  # not needed to feel the bumps; saves time
+    return sc.validate()
+
+
+def _bump_top_depth(base: str, dx: float) -> float:
+    """Depth below the rim (m) of the highest bump point under a peg centred dx from the pocket
+    centre (for the slanted bases the slope rises towards -x, the peg's -x edge touches first)."""
+    if base in ("back_flat", "left_flat"):
+        return g.BUMP_DEPTH
+    return g.SLOPE_OFFSET + max(g.SLOPE_X_HIGH, dx - g.PEG_RADIUS)
+
+
+@dataclass
+class PadSample:
+    image: np.ndarray  # (H, W, 3) uint8
+    pressure: np.ndarray  # (H, W) Pa
+    markers: np.ndarray  # (rows, cols, 3) mm, in S
+    wrench: np.ndarray  # (6,) [torque; force] on the pad in S
+    R_WS: np.ndarray  # sensing frame orientation (from the plant)
+    p_WSo: np.ndarray
+
+
+@dataclass
+class Sample:
+    t: float
+    measure: dict  # PackingTask.measure: depth, slip, tilt_deg, force
+    a_W: np.ndarray  # peg axis (its +z, pointing down the grasp) in W
+    R_TO: np.ndarray  # peg orientation in the TCP frame
+    pads: dict = field(default_factory=dict)  # side -> PadSample
+
+
+@dataclass
+class Episode:
+    base: str
+    seed: int
+    offset_xy: np.ndarray
+    samples: list  # one Sample per sensor sample (30 Hz), from t = 0
+    ref_index: int  # the reference sample: the last one before the descent
+    hit: int | None  # first sample after the reference whose load exceeded `load_threshold`
+
+    @property
+    def ref(self) -> Sample:
+        return self.samples[self.ref_index]
+
+    def load(self, k: int) -> float:
+        """N the grasp no longer carries along the finger at sample k (sensor reading)."""
+        return -sum(self.samples[k].pads[s].wrench[3] - self.ref.pads[s].wrench[3]
+                    for s in SIDES)
+
+    def marker_change(self, k: int, side: str) -> np.ndarray:
+        return self.samples[k].pads[side].markers - self.ref.pads[side].markers
+
+
+def _pad_sample(station, sctx, pctx, side) -> PadSample:
+    d, plant = station.diagram, station.plant
+    X_WS = plant.GetFrameByName(f"gelsight_{side}", station.hand).CalcPoseInWorld(pctx)
+    return PadSample(
+        image=d.GetOutputPort(f"gelsight_{side}.tactile_image").Eval(sctx).data.copy(),
+        pressure=d.GetOutputPort(f"gelsight_{side}.pressure_map").Eval(sctx).data[..., 0].copy(),
+        markers=d.GetOutputPort(f"gelsight_{side}.marker_displacement").Eval(sctx).reshape(
+            station.scenario.gelsight.sensor.marker_rows,
+            station.scenario.gelsight.sensor.marker_cols, 3).copy(),
+        wrench=d.GetOutputPort(f"gelsight_{side}.contact_wrench").Eval(sctx).copy(),
+        R_WS=X_WS.rotation().matrix().copy(), p_WSo=X_WS.translation().copy())
+
+
+class _Push:
+    """Task for one push: the seeded start near the bump, standing still, then descending.
+
+    `stop(episode)` ends it (checked after every tick); `mass` overrides the peg's mass in the
+    Context (gravity compensation keeps the nominal mass)."""
+
+    def __init__(self, station, opening, *, xy_range, start_above, ticks, settle_ticks,
+                 load_threshold, stop, mass=None):
+        self.station, self.opening, self.xy_range = station, opening, xy_range
+        self.start_above, self.n_ticks, self.load_threshold = start_above, ticks, load_threshold
+        self.stop, self.mass = stop, mass
+        self.rate_hz = station.scenario.gelsight.sensor.update_rate_hz
+        self.ref_index = round(settle_ticks / station.scenario.policy_rate_hz * self.rate_hz)
+        self.task = packing.PackingTask(station.scenario)
+        self.episode = None
+
+    def reset(self, st, root_context, seed):
+        rng = np.random.default_rng([seed, 17])
+        dxy = rng.uniform(-self.xy_range, self.xy_range, 2)
+        above = rng.uniform(*self.start_above)
+        depth = _bump_top_depth(st.scene.base_name, dxy[0]) - above
+        p_tip = packing.pocket_centre_W(st.scene) + np.array([dxy[0], dxy[1], -depth])
+        p_WT = p_tip - packing.R_WT_DOWN @ (st.scene.X_TO @ np.array(
+            [0.0, 0.0, st.scene.object_half_length]))
+        packing.set_grasped_start(st, root_context, RigidTransform(packing.R_WT_DOWN, p_WT))
+        pctx = st.plant.GetMyMutableContextFromRoot(root_context)
+        st.plant.SetPositions(pctx, st.hand, np.array([self.opening, self.opening]))
+        if self.mass is not None:
+            st.scene.object_body.SetMass(pctx, self.mass)
+        self.episode = Episode(st.scene.base_name, seed, dxy, [], self.ref_index, None)
+        return {}
+
+    def observe(self, root_context):
+        """Records the sample just taken (an EpisodeLoop observer at the sensor rate)."""
+        st, ep = self.station, self.episode
+        sctx = st.diagram.GetMyContextFromRoot(root_context)
+        pctx = st.plant.GetMyContextFromRoot(root_context)
+        X_WO = st.plant.EvalBodyPoseInWorld(pctx, st.scene.object_body)
+        X_WT = st.tcp_frame().CalcPoseInWorld(pctx)
+        sample = Sample(t=root_context.get_time(), measure=self.task.measure(st, root_context),
+                        a_W=X_WO.rotation().matrix()[:, 2].copy(),
+                        R_TO=(X_WT.inverse() @ X_WO).rotation().matrix().copy())
+        for side in SIDES:
+            sample.pads[side] = _pad_sample(st, sctx, pctx, side)
+        ep.samples.append(sample)
+        k = len(ep.samples) - 1
+        if ep.hit is None and k > ep.ref_index and ep.load(k) > self.load_threshold:
+            ep.hit = k
+
+    def check(self, st, root_context):
+        return Outcome(True, "stopped") if self.stop(self.episode) else None
+
+    def time_limit(self, st):
+        return self.n_ticks / st.scenario.policy_rate_hz
+
+
+def push(base, seed, opening, *, descend_ticks=30, xy_range=0.003, start_above=(0.001, 0.003),
+         load_threshold=2.0, stop=None, mass=None, settle_ticks=SETTLE_TICKS) -> Episode:
+    station = build_station(_scenario(base))
+    actions = np.zeros((settle_ticks + descend_ticks, 3))
+    actions[settle_ticks:, 2] = -1.0
+    task = _Push(station, opening, xy_range=xy_range, start_above=start_above,
+                 ticks=len(actions), settle_ticks=settle_ticks, load_threshold=load_threshold,
+                 stop=stop or (lambda ep: False), mass=mass)
+    EpisodeLoop(station, ActionSequencePolicy(actions), task).run(
+        seed, observers=[(task.rate_hz, task.observe)])
+    return task.episode
+
+
+def _after_hit(n):
+    """Stop rule (checked at the policy ticks): n samples after the load first exceeded the
+    threshold."""
+    return lambda ep: ep.hit is not None and len(ep.samples) - 1 >= ep.hit + n
+
+
+@pytest.fixture(scope="module")
+def opening():
+    """Settled finger opening (m): the peg held still for 5 s from the task's own start."""
+    station = build_station(_scenario("back_flat"))
+    task = packing.PackingTask(station.scenario)
+    out = {}
+
+    class Hold:
+        def reset(self, st, ctx, seed):
+            return task.reset(st, ctx, seed)
+
+        def check(self, st, ctx):
+            return None
+
+        def time_limit(self, st):
+            return 5.0
+
+    loop = EpisodeLoop(station, ActionSequencePolicy(np.zeros((50, 3))), Hold())
+
+    def last(ctx):
+        out["q"] = station.plant.GetPositions(station.plant.GetMyContextFromRoot(ctx), station.hand)
+
+    loop.run(0, on_tick=last)
+    q = out["q"]
+    assert abs(q[0] - q[1]) < 1e-5 and g.PEG_RADIUS - 0.003 < q[0] < g.PEG_RADIUS
+    return float(q.mean())
+
+
+# ------------------------------------------------------------------------------ helpers
+def stripe_angle_deg(pressure: np.ndarray) -> float:
+    """Orientation of the pressure stripe in the pad plane: principal axis of the pressure's
+    second moments, degrees from +x_S towards +y_S, in (-90, 90] (columns are x_S, rows y_S)."""
+    w = pressure.astype(np.float64)
+    rows, cols = np.indices(w.shape)
+    m = w.sum()
+    cx, cy = (w * cols).sum() / m, (w * rows).sum() / m
+    mxx = (w * (cols - cx) ** 2).sum() / m
+    myy = (w * (rows - cy) ** 2).sum() / m
+    mxy = (w * (cols - cx) * (rows - cy)).sum() / m
+    return math.degrees(0.5 * math.atan2(2.0 * mxy, mxx - myy))
+
+
+def _wrap180(a: float) -> float:
+    """Angle difference of two undirected lines, in (-90, 90]."""
+    return (a + 90.0) % 180.0 - 90.0
+
+
+def peg_angles_in_pad(pad: PadSample, a_W: np.ndarray) -> tuple[float, float]:
+    """(in-plane angle of the peg axis from +x_S, out-of-plane tilt towards +z_S), degrees."""
+    a_S = pad.R_WS.T @ a_W
+    return (math.degrees(math.atan2(a_S[1], a_S[0])),
+            math.degrees(math.asin(np.clip(a_S[2], -1.0, 1.0))))
+
+
+_INK_KERNEL = np.ones((15, 15), np.uint8)
+
+
+def marker_ink_centroid_px(image: np.ndarray, threshold: float = 12.0) -> np.ndarray:
+    """(col, row) centroid of the marker dots' ink in a tactile image, pixels.
+
+    Dots are what a closing with a 15 px square (larger than a dot, smaller than the pitch)
+    removes (black-hat of the lightly blurred grey image). The ink centroid moves by the mean
+    marker displacement, with no dot-to-dot tracking, even when markers move by more than
+    their pitch."""
+    grey = cv2.GaussianBlur(image.astype(np.float32).mean(axis=2), (0, 0), 1.0)
+    ink = cv2.morphologyEx(grey, cv2.MORPH_BLACKHAT, _INK_KERNEL)
+    ink[ink < threshold] = 0.0
+    total = ink.sum()
+    return np.array([(ink.sum(axis=0) * np.arange(ink.shape[1])).sum() / total,
+                     (ink.sum(axis=1) * np.arange(ink.shape[0])).sum() / total])
+
+
+def _plus_y_pad(ep: Episode) -> tuple[str, str]:
+    """(pad at +y_W, i.e. on the left shelf's side; the other pad)."""
+    ys = {s: ep.ref.pads[s].p_WSo[1] for s in SIDES}
+    plus = max(SIDES, key=ys.get)
+    return plus, next(s for s in SIDES if s != plus)
+
+
+def load_share_asymmetry(ep: Episode, k: int, source: str) -> float:
+    """(S+ - S-) / (S+ + S-), S = the pad's shear along -x_S (the upward drag of the peg's
+    support) averaged over the pad: + the pad on the +y_W side, - the other. From the
+    ``marker_displacement`` port (source 'markers') or from the tactile images (source 'image':
+    shift of the marker-ink centroid against the reference frame, x_S = columns)."""
+    plus, minus = _plus_y_pad(ep)
+    shear = {}
+    for s in (plus, minus):
+        if source == "markers":
+            shear[s] = -ep.marker_change(k, s)[..., 0].mean()
+        else:
+            shift = (marker_ink_centroid_px(ep.samples[k].pads[s].image)
+                     - marker_ink_centroid_px(ep.ref.pads[s].image))
+            shear[s] = -shift[0]
+    return float((shear[plus] - shear[minus]) / (shear[plus] + shear[minus]))
+
+
+def rotation_in_grasp(ep: Episode, k: int) -> np.ndarray:
+    """Rotation vector (deg) of the peg in the TCP frame at sample k against the reference."""
+    aa = AngleAxis(ep.ref.R_TO.T @ ep.samples[k].R_TO)
+    return np.degrees(aa.angle()) * ep.ref.R_TO @ aa.axis()
+
+
+# ------------------------------------------------------- 1. the stripe turns with the peg
+@pytest.mark.parametrize("base", ["back_flat", "left_flat"])
+def test_pressure_stripe_turns_with_the_peg_tilt_in_the_grasp(base, opening):
+    """Pushed onto a flat bump, the peg's tip sticks on the shelf and the peg turns in the grasp
+    (in the pad plane, see test 2's xfail for why the same way on both bumps). The contact
+    stripe in each pad's ``pressure_map`` turns with it: its principal axis matches the peg axis
+    projected into the pad plane (plant poses) within 3 deg while the tilt grows to 6 deg."""
+    ep = push(base, 0, opening, descend_ticks=45, load_threshold=1.0,
+              stop=lambda e: e.samples[-1].measure["tilt_deg"] >= 6.0)
+    assert ep.samples[-1].measure["tilt_deg"] >= 6.0, "the peg never tilted 6 deg in the grasp"
+    checked, rows = 0, []
+    for smp in ep.samples[ep.ref_index:]:
+        if smp.measure["tilt_deg"] < 1.0:
+            continue
+        for side in SIDES:
+            in_plane, out_of_plane = peg_angles_in_pad(smp.pads[side], smp.a_W)
+            if abs(out_of_plane) > 0.3 * abs(in_plane):
+                continue  # not an in-plane rotation for this pad
+            stripe = stripe_angle_deg(smp.pads[side].pressure)
+            rows.append((round(smp.t, 2), side, round(smp.measure["tilt_deg"], 2),
+                         round(in_plane, 2), round(out_of_plane, 3), round(stripe, 2)))
+            assert abs(_wrap180(stripe - in_plane)) < 3.0, rows
+            checked += 1
+    # Both pads see the in-plane turn, at several tilts; the stripe really turned.
+    assert checked >= 20 and {r[1] for r in rows} == set(SIDES), rows
+    assert max(abs(r[5]) for r in rows) > 5.0, rows
+    print(f"\n{base}: (t, pad, tilt, peg in-plane, peg out-of-plane, stripe) deg:", rows)
+
+
+# ---------------------------------------------- 2. back flat vs left flat, from touch alone
+TRAIN_SEEDS = (0, 1, 2)
+TEST_SEEDS = tuple(range(100, 110))
+FLAT_BASES = ("back_flat", "left_flat")
+AFTER_HIT = 9  # samples (0.3 s) after the load first exceeded 2 N; features over 0.1-0.3 s
+FLAT_XY_RANGE = 0.002  # start offset +-2 mm (the expert aligns to +-0.8 mm, plus DART noise)
+
+
+@pytest.fixture(scope="module")
+def flat_pushes(opening):
+    return {(base, seed): push(base, seed, opening, xy_range=FLAT_XY_RANGE,
+                               stop=_after_hit(AFTER_HIT))
+            for base in FLAT_BASES for seed in TRAIN_SEEDS + TEST_SEEDS}
+
+
+def _flat_features(flat_pushes, source):
+    """Load-share asymmetry averaged over the samples 0.1-0.3 s after the 2 N contact (the
+    first 0.1 s holds the impact transient)."""
+    out = {}
+    for (base, seed), ep in flat_pushes.items():
+        assert ep.hit is not None, f"{base} seed {seed}: the load never reached 2 N"
+        out[(base, seed)] = float(np.mean([load_share_asymmetry(ep, ep.hit + j, source)
+                                           for j in range(3, AFTER_HIT + 1)]))
+    return out
+
+
+@pytest.mark.parametrize("source", ["markers", "image"])
+def test_back_and_left_flat_are_told_apart_by_touch(flat_pushes, source):
+    """The left shelf supports the peg off its axis towards +y_W, so the pad on that side takes
+    more of the support (a moment about x_W carried as a difference of the two pads' shear);
+    the back shelf's offset is along x_W, which both pads share. A nearest-centroid classifier
+    on the load-share asymmetry, fitted on 3 seeds per base, labels all 10 test seeds of each
+    base, from ``marker_displacement`` and, independently, from the tactile images."""
+    feats = _flat_features(flat_pushes, source)
+    centre = {b: np.mean([feats[(b, s)] for s in TRAIN_SEEDS]) for b in FLAT_BASES}
+    table = {b: [round(feats[(b, s)], 3) for s in TEST_SEEDS] for b in FLAT_BASES}
+    msg = f"{source}: class centres {centre}, test features {table}"
+    wrong = [(b, s) for b in FLAT_BASES for s in TEST_SEEDS
+             if min(FLAT_BASES, key=lambda c: abs(feats[(b, s)] - centre[c])) != b]
+    assert not wrong, f"misclassified {wrong}; {msg}"
+    assert centre["left_flat"] - centre["back_flat"] > 0.1, msg
+    print("\n" + msg)
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "station physics: on both flat bumps the peg turns in the grasp about the same axis (the "
+    "pads' normal). Its tip sticks on the shelf while the joint-PD arm yields about 9 mm in +x "
+    "under the upward load, so the grasp drags the peg top sideways whatever the bump; the "
+    "bump's own moment only changes the load share between the pads (test above). See "
+    "docs/gelsight.md, 'In the packing station'."))
+def test_flat_bumps_tilt_the_peg_about_different_axes(flat_pushes):
+    """The paper: the two flat bumps tilt the peg in different directions. Measured here from
+    the plant: the peg's rotation in the grasp 0.3 s after the 2 N contact, mean axis per base;
+    the two axes should differ by more than 45 deg."""
+    axes = {}
+    for base in FLAT_BASES:
+        vs = [rotation_in_grasp(ep, ep.hit + AFTER_HIT) for (b, s), ep in flat_pushes.items()
+              if b == base]
+        mean = np.mean([v / np.linalg.norm(v) for v in vs], axis=0)
+        axes[base] = (mean / np.linalg.norm(mean), np.round(np.mean(vs, axis=0), 3))
+    angle = math.degrees(math.acos(np.clip(axes["back_flat"][0] @ axes["left_flat"][0], -1, 1)))
+    assert angle > 45.0, f"axes (unit, mean rotation vector deg, TCP frame): {axes}; {angle:.1f} deg apart"
+
+
+# ------------------------------------------ 3. hard and soft slanted feel alike at first touch
+FIRST_TOUCH_N = 0.5
+
+
+@pytest.fixture(scope="module")
+def first_touch(opening):
+    """Both pads' frames at the first sample (30 Hz) whose load exceeds 0.5 N, 3 seeds per
+    base."""
+    out = {}
+    for base in ("hard_slanted", "soft_slanted", "back_flat"):
+        for seed in (0, 1, 2):
+            ep = push(base, seed, opening, descend_ticks=60, xy_range=0.002,
+                      load_threshold=FIRST_TOUCH_N, stop=_after_hit(0))
+            assert ep.hit is not None, f"{base} seed {seed}: no contact"
+            k = ep.hit
+            out[(base, seed)] = dict(
+                load=ep.load(k),
+                image=np.concatenate([cv2.resize(
+                    tactile_difference_image(ep.samples[k].pads[s].image, ep.ref.pads[s].image),
+                    TACTILE_INPUT_WH, interpolation=cv2.INTER_AREA) for s in SIDES]),
+                markers=np.concatenate([ep.marker_change(k, s) for s in SIDES]))
+    return out
+
+
+def _mean_distance(first_touch, a, b, fn):
+    keys = sorted(first_touch)
+    vals = [fn(first_touch[i], first_touch[j]) for i in keys for j in keys
+            if i[0] == a and j[0] == b and i != j]
+    return float(np.mean(vals))
+
+
+@pytest.mark.parametrize("what", ["image", "markers"])
+def test_hard_and_soft_slanted_feel_alike_at_first_touch(first_touch, what):
+    """At the first sample over 0.5 N the hard and the soft slope give nearly the same tactile
+    frames (both pads), at least twice as close to each other as either is to the back flat
+    bump: ``tactile_difference_image`` at the policy's 80 x 60 input (mean absolute difference,
+    grey levels; the sensor noise alone gives about 1.7 between two frames) and the marker
+    field change (RMS, um)."""
+    if what == "image":
+        fn = lambda p, q: float(np.abs(p["image"] - q["image"]).mean() * 255.0)  # noqa: E731
+    else:
+        fn = lambda p, q: float(np.sqrt(((p["markers"] - q["markers"]) ** 2).sum(-1).mean()) * 1e3)  # noqa: E731
+    d = {pair: _mean_distance(first_touch, *pair, fn) for pair in [
+        ("hard_slanted", "soft_slanted"), ("hard_slanted", "back_flat"),
+        ("soft_slanted", "back_flat"), ("hard_slanted", "hard_slanted"),
+        ("soft_slanted", "soft_slanted")]}
+    loads = {k: round(v["load"], 2) for k, v in first_touch.items()}
+    msg = f"{what} distances {d}; loads at the sample (N) {loads}"
+    alike = d[("hard_slanted", "soft_slanted")]
+    assert alike < 0.5 * min(d[("hard_slanted", "back_flat")], d[("soft_slanted", "back_flat")]), msg
+    print("\n" + msg)
+
+
+# ----------------------------------------------------------- 4. held weight shows as shear
+MASSES = (0.03, 0.06, 0.12)
+
+
+@pytest.fixture(scope="module")
+def held(opening):
+    """The peg held still for 1.5 s with each mass; both pads' last samples."""
+    out = {}
+    for m in MASSES:
+        ep = push("back_flat", 0, opening, descend_ticks=0, settle_ticks=15, mass=m,
+                  start_above=(0.010, 0.012))
+        out[m] = ep.samples[-1]
+    return out
+
+
+def test_held_weight_shows_as_shear_along_gravity(held):
+    """Held still, the peg's weight is carried by friction: the markers of both pads move along
+    gravity projected into the pad plane (+x_S, down the finger), by an amount proportional to
+    the mass. Summed over the pads in W, the mean marker displacement equals
+    m g H / (G A_image) (gel thickness H, shear modulus G, imaged area A) within 5 %, and points
+    along -z_W within 2 deg. How the weight is shared between the pads (and a small twist couple
+    in y_S) is statically indeterminate and set by the start transient, so per pad only the
+    along-gravity component is checked: positive and growing with the mass."""
+    cfg = Scenario().gelsight.sensor
+    w_mm, h_mm = cfg.field_of_view_mm
+    per_kg = 9.81 * cfg.gel_thickness_m / (cfg.shear_modulus_pa * w_mm * h_mm * 1e-6) * 1e3  # mm/kg
+    rows, along = [], {s: [] for s in SIDES}
+    for m in MASSES:
+        tick = held[m]
+        total_W = np.zeros(3)
+        for s in SIDES:
+            pad = tick.pads[s]
+            u = pad.markers[..., :2].mean(axis=(0, 1))  # mm, in S
+            g_S = pad.R_WS.T @ np.array([0.0, 0.0, -1.0])
+            g_in = g_S[:2] / np.linalg.norm(g_S[:2])
+            assert g_in[0] > 0.99  # gravity in the pad plane is +x_S (down the finger)
+            along[s].append(float(u @ g_in))
+            total_W += pad.R_WS[:, :2] @ u
+        angle = math.degrees(math.acos(-total_W[2] / np.linalg.norm(total_W)))
+        rows.append((m, np.round(total_W * 1e3, 2), round(m * per_kg * 1e3, 2), round(angle, 2),
+                     {s: round(along[s][-1] * 1e3, 2) for s in SIDES}))
+        msg = f"(mass kg, total shear in W um, expected um, deg off gravity, per pad um): {rows}"
+        assert angle < 2.0, msg
+        assert np.linalg.norm(total_W) == pytest.approx(m * per_kg, rel=0.05), msg
+    for s in SIDES:
+        assert along[s][0] > 0 and np.all(np.diff(along[s]) > 0), msg
+    print("\n" + msg)
+
+
+# --------------------------------------------------------------------------- 5. determinism
+def _fingerprint(ep: Episode) -> list:
+    return [(t.t, *(p.image.tobytes() for p in t.pads.values()),
+             *(p.pressure.tobytes() for p in t.pads.values()),
+             *(p.markers.tobytes() for p in t.pads.values()),
+             *(p.wrench.tobytes() for p in t.pads.values())) for t in ep.samples]
+
+
+def test_station_tactile_outputs_are_deterministic(opening):
+    """The same short push (onto the back flat bump, seed 3) twice, each in a freshly built
+    station: every image, pressure map, marker field and wrench is bit-identical at every
+    tick. The contact is real (load > 2 N) and the images change over the episode."""
+    runs = [push("back_flat", 3, opening, stop=_after_hit(3)) for _ in range(2)]
+    a, b = (_fingerprint(ep) for ep in runs)
+    assert runs[0].hit is not None and runs[0].load(runs[0].hit) > 2.0
+    assert len(a) == len(b) and all(x == y for x, y in zip(a, b, strict=True))
+    first, last = runs[0].samples[0].pads["left"], runs[0].samples[-1].pads["left"]
+    assert np.abs(last.image.astype(int) - first.image.astype(int)).mean() > 1.0
