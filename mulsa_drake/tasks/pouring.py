@@ -354,6 +354,7 @@ class PouringTask:
         X_WO = plant.EvalBodyPoseInWorld(pctx, station.scene.object_body)
         X_WT = station.tcp_frame().CalcPoseInWorld(pctx)
         slip = float(np.linalg.norm((X_WT.inverse() @ X_WO).translation() - station.scene.X_TO.translation()))
+        m = {k: float(v) for k, v in m.items()}
         return {
             "poured_g": m["landed"], "spilled_g": m["spilled"], "held_g": m["held"],
             "in_flight_g": m["in_flight"], "scale_g": scale,
@@ -373,7 +374,7 @@ class PouringTask:
         settled = t_active >= 0 and root_context.get_time() - t_active >= self.params.settle_time - 1e-9
         returned = m["tilt_deg"] <= m["threshold_tilt_deg"] - self.params.return_margin_deg
         if poured > 0 and settled and (returned or m["held_g"] <= 0):
-            ok = m["error_g"] <= self.params.success_tolerance
+            ok = bool(m["error_g"] <= self.params.success_tolerance)
             return Outcome(ok, "poured" if ok else "off_target", info=m)
         return None
 
