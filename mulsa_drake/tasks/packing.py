@@ -48,7 +48,7 @@ from mulsa_drake.tasks.common import HeldObjectLoad, Outcome
 
 # TCP orientation during the task: pointing down, fingers closing along W's y.
 R_WT_DOWN = RotationMatrix(np.diag([1.0, -1.0, -1.0]))
-GRIP_PRELOAD = 0.0010  # m the pads start pressed into the object
+GRIP_PRELOAD = 0.00156  # m the pads start pressed into the object: the settled 20 N grasp
 
 
 @dataclass
