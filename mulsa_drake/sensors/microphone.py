@@ -408,17 +408,18 @@ class ContactMicrophone(LeafSystem):
         sample_count: number of samples synthesised so far (vector of size 1); the newest
             sample of ``audio_buffer`` / ``audio`` has index sample_count - 1 (t = index / fs).
 
-    State (Context): discrete group 0 ``state`` = [blocks synthesised, contacts tracked |
+    State (Context): one discrete group = [blocks synthesised, contacts tracked, seed |
     ``modes`` (resonator, external-resonator and high-pass states) | ``contacts`` (per tracked
     contact: geometry pair, previous normal force, previous scrape amplitude, material, gain) |
-    ``velocities`` (V_WB of movable bodies with geometry at the last update)] (one group, so an
-    update fetches it with one call), discrete group 1 ``recent`` (a ring of the last 10
-    blocks); abstract ``history`` (AudioHistory: the older blocks). A periodic discrete update
+    ``velocities`` (V_WB of movable bodies with geometry at the last update) | ``recent`` (a
+    ring of the last 10 blocks)] (one group: an update fetches it with one call); abstract
+    ``history`` (AudioHistory: the older blocks). A periodic discrete update
     (``update_period``, offset 0) synthesises into ``recent``; a periodic unrestricted update
     every 5 blocks files the blocks not yet filed into the history. Initialization events reset
     everything; the contacts present in the first block (t = 0) are adopted as the initial
     condition and make no onset sound.
-    Per-context random seed: numeric parameter 0 (``set_seed``).
+    Per-context random seed: numeric parameter 0 (``set_seed``; copied into the state at
+    initialization).
 
     Construct with ``AddContactMicrophone`` or directly:
     ``ContactMicrophone(plant, scene_graph, body, config, material_lookup)``.
@@ -544,18 +545,18 @@ class ContactMicrophone(LeafSystem):
         # --- state
         K = self._bank.num_modes
         # modes (re, im), external resonators (re, im), high-pass (x_prev, y_prev)
-        # One group ``state`` (one accessor call per update) laid out as
-        # [blocks synthesised, contacts tracked | modes (re, im), external resonators (re, im),
-        #  high-pass (x_prev, y_prev) | contacts (_SLOT_FIELDS each) | velocities (6 each)]
-        # and the ring ``recent`` (block k in slot k mod 2S).
+        # One discrete group (one accessor call per update) laid out as
+        # [blocks synthesised, contacts tracked, seed | modes (re, im), external resonators
+        #  (re, im), high-pass (x_prev, y_prev) | contacts (_SLOT_FIELDS each) | velocities
+        #  (6 each) | recent: a ring of 2S blocks, block k in slot k mod 2S].
         n_modes = 2 * K + 2 * self._n_ext + 2
-        self._modes_sl = slice(2, 2 + n_modes)
+        self._modes_sl = slice(3, 3 + n_modes)
         self._slots_sl = slice(self._modes_sl.stop,
                                self._modes_sl.stop + _SLOT_FIELDS * config.max_contacts)
         self._vprev_sl = slice(self._slots_sl.stop,
                                self._slots_sl.stop + 6 * len(self._sound_bodies))
-        self._s_state = self.DeclareDiscreteState(self._vprev_sl.stop)
-        self._s_recent = self.DeclareDiscreteState(self._R * N)
+        self._ring0 = self._vprev_sl.stop  # start of the ring
+        self._s_state = self.DeclareDiscreteState(self._ring0 + self._R * N)
         self._s_hist = self.DeclareAbstractState(
             AbstractValue.Make(AudioHistory.empty(self._num_blocks, N)))
         self._p_seed = self.DeclareNumericParameter(BasicVector([float(config.seed)]))
@@ -601,10 +602,15 @@ class ContactMicrophone(LeafSystem):
         return sorted(self._group)
 
     def set_seed(self, context, seed: int) -> None:
-        """Per-context random seed (noise floor, scraping noise, jitter, external sources)."""
+        """Per-context random seed (noise floor, scraping noise, jitter, external sources).
+
+        Sets numeric parameter 0 and the copy the updates read (kept in the discrete state,
+        refreshed from the parameter at initialization), so it applies from the next block.
+        """
         if not (isinstance(seed, (int, np.integer)) and seed >= 0):
             raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
         context.get_mutable_numeric_parameter(self._p_seed).SetAtIndex(0, float(seed))
+        context.get_mutable_discrete_state(self._s_state).SetAtIndex(2, float(seed))
 
     def get_audio_output_port(self):
         return self.GetOutputPort("audio")
@@ -617,8 +623,9 @@ class ContactMicrophone(LeafSystem):
 
     def _recent(self, context, hist) -> list[np.ndarray]:
         """Blocks synthesised since the last filing, oldest first."""
-        count = int(context.get_discrete_state(self._s_state).GetAtIndex(0))
-        ring = context.get_discrete_state(self._s_recent).value()
+        x = context.get_discrete_state(self._s_state).value()
+        count = int(x[0])
+        ring = x[self._ring0 :]
         N, R = self._N, self._R
         return [ring[(k % R) * N : (k % R + 1) * N] for k in range(hist.filed, count)]
 
@@ -838,9 +845,9 @@ class ContactMicrophone(LeafSystem):
     # ------------------------------------------------------------------ events
     def _initialize(self, context, discrete_state):
         """Reset the discrete state (the contacts of the first block are adopted silently)."""
-        discrete_state.get_mutable_vector(self._s_recent).get_mutable_value()[:] = 0.0
         x = discrete_state.get_mutable_vector(self._s_state).get_mutable_value()
         x[:] = 0.0
+        x[2] = context.get_numeric_parameter(self._p_seed).GetAtIndex(0)
         x[self._slots_sl] = -1.0
         if self._sound_bodies:
             x[self._vprev_sl] = self._read_velocities(self._vel_port.Eval(context))
@@ -859,9 +866,8 @@ class ContactMicrophone(LeafSystem):
     def _update(self, context, discrete_state):
         cfg = self._config
         N, bank = self._N, self._bank
-        seed = int(context.get_numeric_parameter(self._p_seed).GetAtIndex(0))
         x = discrete_state.get_mutable_vector(self._s_state).get_mutable_value()
-        block, tracked = int(x[0]), int(x[1])
+        block, tracked, seed = int(x[0]), int(x[1]), int(x[2])
         modes, slots, vstate = x[self._modes_sl], x[self._slots_sl], x[self._vprev_sl]
         K = bank.num_modes
         ts = 1.0 / self._fs
@@ -927,9 +933,8 @@ class ContactMicrophone(LeafSystem):
 
         floor = cfg.noise_floor
         clip = cfg.clip_level
-        slot = (block % self._R) * N
-        out = discrete_state.get_mutable_vector(self._s_recent).get_mutable_value()[
-            slot : slot + N]  # this block's slot of the ring, written in place
+        slot = self._ring0 + (block % self._R) * N
+        out = x[slot : slot + N]  # this block's slot of the ring, written in place
         if events or noise or dense or ext_y is not None or modes.any():
             z = modes[:K] + 1j * modes[K : 2 * K]
             y, z = bank.step(z, events, dense, noise)
@@ -1040,13 +1045,13 @@ class ContactMicrophone(LeafSystem):
 
     # ------------------------------------------------------------------ outputs
     def _calc_audio(self, context, output):
-        count = int(context.get_discrete_state(self._s_state).GetAtIndex(0))
+        x = context.get_discrete_state(self._s_state).value()
+        count = int(x[0])
         if count == 0:
             output.SetFromVector(np.zeros(self._N))
             return
-        slot = ((count - 1) % self._R) * self._N
-        output.SetFromVector(context.get_discrete_state(self._s_recent).value()[
-            slot : slot + self._N])
+        slot = self._ring0 + ((count - 1) % self._R) * self._N
+        output.SetFromVector(x[slot : slot + self._N])
 
     def _calc_buffer(self, context, output):
         output.SetFromVector(np.concatenate(self.blocks(context))[-self._B :])
