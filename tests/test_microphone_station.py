@@ -14,12 +14,12 @@ Measured (2-core machine; ranges over seeds 0-9, noise floor off unless stated):
   waveform is exactly 0 with ``noise_floor = 0``; with the default floor its std is within 0.3 %
   of 1e-4 (the grasp's gel-pad contacts are -40 dB and below the sensor's thresholds);
 * hard vs soft slanted bump, same seed, same motion (first contact at the same instant):
-  energy over the 0.5 s after contact 0.38-0.51 (hard) vs 2.8e-6-3.5e-6 (soft, 50 dB less);
-  spectral centroid 1540-1810 Hz vs 89-98 Hz (>= 15x); attack (RMS over the first 20 ms /
-  RMS over the 0.5 s) 0.46-1.08 vs 0.003-0.17: the PLA contact is at its full level at once,
+  energy over the 0.5 s after contact 0.39-0.55 (hard) vs 2.8e-6-3.5e-6 (soft, 50 dB less);
+  spectral centroid 1540-1830 Hz vs 90-99 Hz (>= 15x); attack (RMS over the first 20 ms /
+  RMS over the 0.5 s) 0.49-1.09 vs 0.01-0.18: the PLA contact is at its full level at once,
   the sponge's sound swells over hundreds of ms as it is compressed;
-* sliding along the left wall at 5 mm/s: normal force 0.75 / 1.57 / 2.77 N gives energy
-  2.6 / 11 / 30 (~F_n^2, as the scraping model's amplitude ~ F_n v_slip);
+* sliding along the left wall at 5 mm/s: normal force 0.75 / 1.58 / 2.77 N gives energy
+  2.3 / 9.8 / 29 (~F_n^2, as the scraping model's amplitude ~ F_n v_slip);
 * onset 0-6 ms after the first peg-base contact (always within the 10 ms block);
 * identical waveforms for a seed (also with the noise floor, and whatever the observer rate),
   sample count = (number of blocks) x 441.
@@ -316,8 +316,8 @@ def test_sliding_along_a_wall_gets_louder_with_the_pressing_force():
     speed are measured over the steady part of the slide (0.5-2 s after it starts): the peg
     keeps touching the wall and slides at the commanded speed for all three, and the sound
     energy grows with the normal force, close to F_n^2 (the scraping amplitude is
-    roughness * F_n * v_slip). Measured: 0.75 / 1.57 / 2.77 N, slip 4.8 mm/s, energy 2.6 /
-    11 / 30.
+    roughness * F_n * v_slip). Measured: 0.75 / 1.58 / 2.77 N, slip 4.8 / 4.8 / 4.6 mm/s,
+    energy 2.3 / 9.8 / 29.
 
     Discrete contact approximation: the station's default SAP. Against the station's wall
     the grasped peg slides smoothly (its speed steady at ~4.8 mm/s, the contact never lost);
