@@ -53,9 +53,9 @@ class AcousticMaterial:
         loss_factors: loss factors eta_k = 2 zeta_k, in (0, 2) (under-damped modes only).
         gains: modal amplitudes a_k [output units per N s of impulse], >= 0.
         contact_time_s: duration tau of an impact on this material [s], > 0; longer = softer.
-            It low-passes impact excitation (``impulse_spectrum_envelope``), converts a force
-            rise dF into an impulse dF * tau, and decides which material of a contact pair
-            "sounds" (the longer contact time dominates).
+            It low-passes impacts and force steps (``impulse_spectrum_envelope``; a step dF
+            rings mode k like an impulse dF / (2 pi f_k)) and decides which material of a
+            contact pair "sounds" (the longer contact time dominates).
         roughness_s_per_m: scraping coefficient rho [s/m], >= 0: sliding with normal force F_n
             and slip speed v excites the modes with white force noise of std rho * F_n * v [N].
         description: free text.
