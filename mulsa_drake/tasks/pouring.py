@@ -384,6 +384,7 @@ class PouringTask:
 
 
 ALIGN, POUR, RETURN, HOLD = range(4)
+PREDICT_WITHIN = 15.0  # g: the expert starts predicting its stop when this close to the target
 
 
 class ScriptedPouringPolicy(LeafSystem):
@@ -508,7 +509,9 @@ class ScriptedPouringPolicy(LeafSystem):
             remaining = self._target - out_g
             q_target = mem["rate_scale"] * float(np.clip(0.6 * remaining, 1.5, 6.0))
             a_phi = 1 if slope < q_target else 0
-            if mem["pending"] is None:
+            # (The tail after a return is at most ~5 g plus the reaction lag's: no need to
+            # predict while more than PREDICT_WITHIN g are still to come.)
+            if mem["pending"] is None and remaining < PREDICT_WITHIN:
                 held = max(self._m0 - out_g, 0.0)
                 more = self.predict_more(held, tilt, a_phi, mem["lag"])
                 mem["prediction"] = out_g + more
