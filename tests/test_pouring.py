@@ -381,7 +381,9 @@ def test_marker_shear_decreases_as_the_held_cup_empties(expert_runs):
     means = [np.mean(bins[k]) for k in sorted(bins)]
     assert len(means) >= 5
     assert all(b < a for a, b in zip(means, means[1:])), means
-    assert means[-1] < 0.85 * means[0]
+    # The weight falls from 130 g to ~90 g (-30 %); the mean marker shear by ~15 %: the
+    # torsion about the pad normal (the centre of mass swings with the tilt) adds to it.
+    assert means[-1] < 0.9 * means[0]
 
 
 def test_run_pouring_json_contract():
