@@ -211,6 +211,14 @@ class PouringParams:
         self.beads.validate()
 
 
+def _validate_sensor(section: str, sensor) -> None:
+    """A sensor config's own validation, reported as a ConfigError under its section."""
+    try:
+        sensor.validate()
+    except ValueError as e:
+        raise ConfigError(f"{section}.sensor: {e}") from None
+
+
 @dataclass
 class GelSightParams:
     """The two fingertip GelSight sensors (``gelsight_left``, ``gelsight_right``)."""
@@ -219,10 +227,7 @@ class GelSightParams:
     sensor: GelSightConfig = field(default_factory=GelSightConfig)  # both pads; seeds differ
 
     def validate(self) -> None:
-        try:
-            self.sensor.validate()
-        except ValueError as e:
-            raise ConfigError(f"gelsight.sensor: {e}") from None
+        _validate_sensor("gelsight", self.sensor)
 
 
 @dataclass
@@ -233,10 +238,7 @@ class MicrophoneParams:
     sensor: ContactMicrophoneConfig = field(default_factory=ContactMicrophoneConfig)
 
     def validate(self) -> None:
-        try:
-            self.sensor.validate()
-        except ValueError as e:
-            raise ConfigError(f"microphone.sensor: {e}") from None
+        _validate_sensor("microphone", self.sensor)
 
 
 @dataclass
