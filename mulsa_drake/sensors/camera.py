@@ -1,11 +1,11 @@
-"""The third-person RGB camera: Drake's RgbdSensorDiscrete on RenderEngineVtk."""
+"""The third-person RGB camera: Drake's RgbdSensor on RenderEngineVtk, colour sampled by a ZeroOrderHold."""
 
 from __future__ import annotations
 
 import numpy as np
+from pydrake.common.value import AbstractValue
 from pydrake.geometry import ColorRenderCamera, DepthRenderCamera, RenderCameraCore
 from pydrake.math import RigidTransform, RotationMatrix
-from pydrake.common.value import AbstractValue
 from pydrake.systems.primitives import ZeroOrderHold
 from pydrake.systems.sensors import CameraInfo, ImageRgba8U, RgbdSensor
 
