@@ -131,11 +131,16 @@ class WindowConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "WindowConfig":
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ValueError(f"unknown WindowConfig field(s) {unknown}")
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+        return config_from_dict(cls, d)
+
+
+def config_from_dict(cls, d):
+    """A config dataclass from its ``asdict`` form (lists back to tuples); unknown keys refused."""
+    known = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(d) - known)
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} field(s) {unknown}")
+    return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
 
 
 def window_times(action_times: np.ndarray, n_obs: int, spacing_s: float) -> np.ndarray:

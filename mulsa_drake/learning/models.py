@@ -51,6 +51,7 @@ from mulsa_drake.learning.dataset import (
     MODALITY_NAMES,
     SharedFrames,
     WindowConfig,
+    config_from_dict,
     parse_modalities,
 )
 from mulsa_drake.learning.episode import ACTION_DIMS, TASKS, class_to_action
@@ -160,11 +161,7 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, d: Mapping) -> "ModelConfig":
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ValueError(f"unknown ModelConfig field(s) {unknown}")
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+        return config_from_dict(cls, d)
 
     @classmethod
     def for_window(cls, window: WindowConfig, **kwargs) -> "ModelConfig":
