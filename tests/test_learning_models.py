@@ -25,6 +25,13 @@ def expected_params(cfg: ModelConfig) -> int:
     total = 0
     for m in cfg.modalities:
         c = CHANNELS[m] + (2 if cfg.coord_conv and m != "a" else 0)
+        if cfg.encoder == "small_cnn":  # 3x3 convs (no bias) + BN (2 per channel), then Linear
+            h, w = cfg.input_shape(m)[2:]
+            for c_out in (16, 32, 64, 64):
+                total += 9 * c * c_out + 2 * c_out
+                c, h, w = c_out, (h + 1) // 2, (w + 1) // 2
+            total += c * h * w * D + D
+            continue
         total += RESNET18_NO_FC - 64 * 3 * 49 + 64 * c * 49 + 512 * D + D
     if cfg.method == "mulsa":
         E = D * (N if cfg.token_mode == "per_modality" else 1)
@@ -71,6 +78,19 @@ def test_shapes_and_parameter_counts(method, mods):
         assert out.attention.shape == (3, cfg.num_heads, T, T)
     else:
         assert out.attention is None
+
+
+def test_small_cnn_encoder_counts_and_shapes():
+    cfg = tiny_model_config("mulsa", "vat", encoder="small_cnn", coord_conv=True)
+    model = build_model(cfg).eval()
+    assert count_parameters(model) == expected_params(cfg)
+    with torch.no_grad():
+        out = model(random_inputs(cfg, 3))
+    assert out.logits.shape == (3, 27)
+    with pytest.raises(ValueError, match="encoder"):
+        tiny_model_config("mulsa", "vat", encoder="vgg")
+    with pytest.raises(ValueError, match="resnet18"):
+        tiny_model_config("mulsa", "vat", encoder="small_cnn", vision_weights="w.safetensors")
 
 
 @pytest.mark.parametrize("kw", [
@@ -156,10 +176,11 @@ def small_dataset():
     return WindowDataset(tiny_episodes(n=2, duration_s=4.0), tiny_window(), "vat")
 
 
-@pytest.mark.parametrize("method", ["mulsa", "du_lstm"])
-def test_frame_shared_equals_naive_encoding(small_dataset, method):
+@pytest.mark.parametrize("method,encoder", [("mulsa", "resnet18"), ("du_lstm", "resnet18"),
+                                            ("mulsa", "small_cnn")])
+def test_frame_shared_equals_naive_encoding(small_dataset, method, encoder):
     torch.manual_seed(0)
-    cfg = tiny_model_config(method, "vat")
+    cfg = tiny_model_config(method, "vat", encoder=encoder)
     model_a = build_model(cfg)
     model_a.set_normalization(small_dataset.normalization_stats())
     init = {k: v.clone() for k, v in model_a.state_dict().items()}

@@ -59,6 +59,7 @@ from mulsa_drake.learning.episode import ACTION_DIMS, TASKS, class_to_action
 METHODS = ("mulsa", "direct_concat", "du_lstm")
 TOKEN_MODES = ("per_frame", "per_modality")
 HEADS = ("joint", "per_dim")
+ENCODERS = ("resnet18", "small_cnn")
 
 
 @dataclass(frozen=True)
@@ -84,6 +85,8 @@ class ModelConfig:
         vision_hw, tactile_hw, audio_hw: (H, W) of one observation fed to the model.
         vision_weights: optional local ResNet-18 weights file (safetensors or torch state
             dict) for the vision trunk; fc weights are ignored.
+        encoder: "resnet18" (paper) or "small_cnn" (four 3x3 conv-BN-ReLU layers, 16-32-64-64
+            channels, stride 2, flattened: keeps where things are; for CPU-sized presets).
     """
 
     method: str = "mulsa"
@@ -104,6 +107,7 @@ class ModelConfig:
     tactile_hw: tuple[int, int] = (96, 128)
     audio_hw: tuple[int, int] = (64, 50)
     vision_weights: str | None = None
+    encoder: str = "resnet18"
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -116,6 +120,10 @@ class ModelConfig:
                              f"expected one of {TOKEN_MODES}")
         if self.head not in HEADS:
             raise ValueError(f"unknown head {self.head!r}; expected one of {HEADS}")
+        if self.encoder not in ENCODERS:
+            raise ValueError(f"unknown encoder {self.encoder!r}; expected one of {ENCODERS}")
+        if self.vision_weights and self.encoder != "resnet18":
+            raise ValueError("vision_weights are ResNet-18 weights; they need encoder='resnet18'")
         for name in ("n_obs", "feature_dim", "num_heads", "lstm_hidden"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -250,17 +258,40 @@ def _coord_channels(x: torch.Tensor) -> torch.Tensor:
     return torch.cat([x, xs, ys], 1)
 
 
-class FrameEncoder(nn.Module):
-    """ResNet-18 trunk for one modality: (U, C, H, W) -> (U, D). Normalises its input."""
+def _small_cnn(in_channels: int, feature_dim: int, hw: tuple[int, int]) -> nn.Sequential:
+    """Four 3x3 conv-BN-ReLU layers (16, 32, 64, 64 channels, stride 2), flattened, Linear."""
+    layers: list[nn.Module] = []
+    c, (h, w) = in_channels, hw
+    for c_out in (16, 32, 64, 64):
+        conv = nn.Conv2d(c, c_out, kernel_size=3, stride=2, padding=1, bias=False)
+        nn.init.kaiming_normal_(conv.weight, mode="fan_out", nonlinearity="relu")
+        layers += [conv, WeightedBatchNorm2d(c_out), nn.ReLU(inplace=True)]
+        c, h, w = c_out, (h + 1) // 2, (w + 1) // 2
+    layers += [nn.Flatten(), nn.Linear(c * h * w, feature_dim)]
+    return nn.Sequential(*layers)
 
-    def __init__(self, in_channels: int, feature_dim: int, coord_conv: bool = False) -> None:
+
+class FrameEncoder(nn.Module):
+    """Trunk for one modality: (U, C, H, W) -> (U, D). Normalises its input.
+
+    ``encoder="resnet18"``: torchvision ResNet-18 (first conv to C channels, fc -> D);
+    ``"small_cnn"``: see :class:`ModelConfig` (needs the input ``hw``).
+    """
+
+    def __init__(self, in_channels: int, feature_dim: int, coord_conv: bool = False,
+                 encoder: str = "resnet18", hw: tuple[int, int] | None = None) -> None:
         super().__init__()
         self.coord_conv = coord_conv
-        trunk = resnet18(weights=None, norm_layer=WeightedBatchNorm2d)
-        trunk.conv1 = nn.Conv2d(in_channels + (2 if coord_conv else 0), 64, kernel_size=7,
-                                stride=2, padding=3, bias=False)
-        nn.init.kaiming_normal_(trunk.conv1.weight, mode="fan_out", nonlinearity="relu")
-        trunk.fc = nn.Linear(512, feature_dim)
+        c_in = in_channels + (2 if coord_conv else 0)
+        if encoder == "small_cnn":
+            if hw is None:
+                raise ValueError("encoder 'small_cnn' needs the input (H, W)")
+            trunk = _small_cnn(c_in, feature_dim, hw)
+        else:
+            trunk = resnet18(weights=None, norm_layer=WeightedBatchNorm2d)
+            trunk.conv1 = nn.Conv2d(c_in, 64, kernel_size=7, stride=2, padding=3, bias=False)
+            nn.init.kaiming_normal_(trunk.conv1.weight, mode="fan_out", nonlinearity="relu")
+            trunk.fc = nn.Linear(512, feature_dim)
         self.trunk = trunk
         self.register_buffer("norm_mean", torch.zeros(in_channels))
         self.register_buffer("norm_std", torch.ones(in_channels))
@@ -374,7 +405,8 @@ class PolicyNet(nn.Module):
         c = config
         D, N, M = c.feature_dim, c.n_obs, len(c.modalities)
         self.encoders = nn.ModuleDict({
-            m: FrameEncoder(MODALITY_CHANNELS[m], D, c.coord_conv and m != "a")
+            m: FrameEncoder(MODALITY_CHANNELS[m], D, c.coord_conv and m != "a", c.encoder,
+                            c.input_shape(m)[2:])
             for m in c.modalities
         })
         if c.vision_weights and load_pretrained:
