@@ -171,6 +171,8 @@ def _add_teleop_parser(sub) -> None:
         p.add_argument("--episodes", type=_positive_int, default=1, help="episodes to record (default 1)")
         p.add_argument("--seed", type=_seed, default=None, help="start-pose seed (default: the next unused)")
         p.add_argument("--scenario", type=Path, default=None, help="scenario YAML (see diagrams/)")
+        p.add_argument("--no-panels", dest="panels", action="store_false",
+                       help="no live sensor panels (camera, GelSight, spectrogram) in the Meshcat scene")
 
 
 def _add_evaluate_parser(sub) -> None:
@@ -387,7 +389,8 @@ def cmd_teleop(args) -> int:
         ds = Dataset.create_or_open(args.out, sc.task, {"created_by": "mulsa teleop"})
         seed = args.seed if args.seed is not None else len(ds.episode_ids()) + len(ds.failed())
         for i in range(args.episodes):
-            outcome, saved = teleop_episode(sc, seed + i, args.out, log=lambda m: print(m, file=sys.stderr))
+            outcome, saved = teleop_episode(sc, seed + i, args.out, log=lambda m: print(m, file=sys.stderr),
+                                            panels=args.panels)
             verdict = f"saved as {saved}" if saved else "discarded"
             print(f"episode {i + 1}/{args.episodes}: {outcome.reason}; {verdict}")
     except (ConfigError, DatasetError, ValueError) as e:

@@ -11,6 +11,12 @@ the key map):
 Each key press moves one step (one 10 Hz tick) along its axis; held keys repeat.
 The episode also ends when the task ends (success or failure); it is then saved
 on Enter or discarded on Escape. Recorded episodes use the expert's format.
+
+Live sensor panels (``panels=True``, the default; ``mulsa teleop ... --no-panels``
+turns them off): beside the robot, on the right of the default Meshcat view, the
+camera image, both GelSight tactile images and the microphone's scrolling log-mel
+spectrogram with a level meter, refreshed at 5 Hz under ``/sensor_panels`` (see
+mulsa_drake.sensor_panels). Disabled sensors have no panel.
 """
 
 from __future__ import annotations
@@ -151,11 +157,16 @@ def wait_for_decision(meshcat, policy: KeyboardTeleopPolicy, root_context, timeo
 
 
 def teleop_episode(scenario, seed: int, out, *, meshcat=None, realtime: bool = True, on_tick=None,
-                   decision_timeout_s: float = 120.0, log=print):
-    """Runs one keyboard-teleoperated episode and saves it to the dataset ``out`` on Enter."""
+                   decision_timeout_s: float = 120.0, log=print, panels: bool = True,
+                   panels_hz: float = 5.0):
+    """Runs one keyboard-teleoperated episode and saves it to the dataset ``out`` on Enter.
+
+    ``panels``: draw the live sensor panels (at ``panels_hz``) in the Meshcat scene.
+    """
     from mulsa_drake.data.recorder import EpisodeRecorder, episode_attrs, episode_id
     from mulsa_drake.data.store import Dataset
     from mulsa_drake.episodes import start_meshcat, task_for
+    from mulsa_drake.sensor_panels import add_sensor_panels
     from mulsa_drake.station import build_station
     from mulsa_drake.tasks.common import EpisodeLoop
 
@@ -163,11 +174,17 @@ def teleop_episode(scenario, seed: int, out, *, meshcat=None, realtime: bool = T
     meshcat = meshcat or start_meshcat()
     station = build_station(scenario, meshcat=meshcat)
     policy = KeyboardTeleopPolicy(meshcat, scenario.task, scenario.policy_rate_hz)
-    loop = EpisodeLoop(station, policy, TeleopTask(task_for(scenario), policy))
+
+    def add_panels(builder, station_system):
+        add_sensor_panels(builder, station_system, meshcat, scenario, publish_hz=panels_hz)
+
+    loop = EpisodeLoop(station, policy, TeleopTask(task_for(scenario), policy),
+                       add_systems=add_panels if panels else None)
     if realtime:
         loop.simulator.set_target_realtime_rate(1.0)
     if log:
-        log(f"teleop: open {meshcat.web_url()} and use the keys listed in the controls panel")
+        log(f"teleop: open {meshcat.web_url()} and use the keys listed in the controls panel"
+            + ("; live sensor panels are beside the robot" if panels else ""))
     rec = EpisodeRecorder(loop)
 
     def tick(ctx):

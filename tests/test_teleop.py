@@ -60,6 +60,10 @@ def test_teleop_records_the_pressed_keys_and_saves_on_enter(tmp_path):
                 "observation.state.tcp_pose"):
         assert key in rec.keys()
     assert np.all(np.diff(rec.array("action.timestamp")) > 0)
+    # Live sensor panels (on by default) for the sensors that are on: no camera here.
+    for name in ("gelsight_left", "gelsight_right", "microphone", "microphone_level"):
+        assert meshcat.HasPath(f"/sensor_panels/{name}")
+    assert not meshcat.HasPath("/sensor_panels/camera")
 
 
 def test_escape_discards(tmp_path):
@@ -78,4 +82,5 @@ def test_escape_discards(tmp_path):
     outcome, saved = teleop_episode(sc, 0, tmp_path / "human", meshcat=meshcat, realtime=False, on_tick=on_tick,
                                     decision_timeout_s=0.5, log=None)
     assert saved is None and outcome.reason == "ended_by_user_discard"
+    assert not meshcat.HasPath("/sensor_panels/gelsight_left")  # no sensors, no panels
     assert Dataset.open(tmp_path / "human").episode_ids() == []

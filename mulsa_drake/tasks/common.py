@@ -81,12 +81,17 @@ class Outcome:
         return d
 
 
-def connect_policy(station, policy: LeafSystem):
+def connect_policy(station, policy: LeafSystem, add_systems=None):
     """Closed-loop diagram: station + a policy whose input ports are named like
-    station outputs and whose ``action`` output drives the station's ``action``."""
+    station outputs and whose ``action`` output drives the station's ``action``.
+
+    ``add_systems(builder, station_system)``, if given, may add observers fed by the
+    station (e.g. mulsa_drake.sensor_panels) before the diagram is built."""
     builder = DiagramBuilder()
     st = builder.AddNamedSystem("station", station.diagram)
     pol = builder.AddNamedSystem("policy", policy)
+    if add_systems is not None:
+        add_systems(builder, st)
     for i in range(policy.num_input_ports()):
         port = policy.get_input_port(i)
         builder.Connect(st.GetOutputPort(port.get_name()), port)
@@ -130,14 +135,15 @@ class EpisodeLoop:
     """Runs one closed-loop episode tick by tick, checking the task's end conditions.
 
     ``task`` provides ``reset(station, context, seed)``, ``check(station, context)``
-    (-> Outcome | None) and ``time_limit(station)``.
+    (-> Outcome | None) and ``time_limit(station)``. ``add_systems`` goes to
+    :func:`connect_policy` (extra systems fed by the station, e.g. live sensor panels).
     """
 
-    def __init__(self, station, policy: LeafSystem, task):
+    def __init__(self, station, policy: LeafSystem, task, *, add_systems=None):
         self.station = station
         self.policy = policy
         self.task = task
-        self.diagram = connect_policy(station, policy)
+        self.diagram = connect_policy(station, policy, add_systems)
         self.simulator = Simulator(self.diagram)
         self.context = self.simulator.get_mutable_context()
 
