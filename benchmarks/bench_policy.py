@@ -27,6 +27,11 @@ CONFIGS = {
     "quick": (dict(camera_resize_wh=(70, 52), camera_crop_wh=(64, 48), tactile_resize_wh=(70, 52),
                    tactile_crop_wh=(64, 48)), dict(feature_dim=64, mlp_hidden=(256, 256))),
     "tiny": (TINY_WINDOW, TINY_MODEL),
+    # the reproduce presets (mulsa_drake.reproduce.PRESETS): small conv encoders
+    "repro-quick": (dict(camera_resize_wh=(70, 52), camera_crop_wh=(64, 48), tactile_resize_wh=(70, 52),
+                         tactile_crop_wh=(64, 48)),
+                    dict(feature_dim=64, mlp_hidden=(256, 256), encoder="small_cnn", coord_conv=True)),
+    "repro-cpu": ({}, dict(feature_dim=128, mlp_hidden=(512, 512), encoder="small_cnn", coord_conv=True)),
 }
 
 
@@ -61,7 +66,8 @@ def bench(name: str, use_cache: bool, ticks: int, method: str = "mulsa") -> tupl
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--ticks", type=int, default=40)
-    ap.add_argument("--configs", nargs="+", default=["paper", "quick"], choices=sorted(CONFIGS))
+    ap.add_argument("--configs", nargs="+", default=["paper", "quick", "repro-quick", "repro-cpu"],
+                    choices=sorted(CONFIGS))
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)

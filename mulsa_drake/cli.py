@@ -198,6 +198,30 @@ def _add_evaluate_parser(sub) -> None:
     ev.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
+def _add_reproduce_parser(sub) -> None:
+    from mulsa_drake.reproduce import METHODS, PRESETS
+
+    rp = sub.add_parser(
+        "reproduce", help="the whole study: demos, every method trained and evaluated, one report",
+        description="Collect demonstrations, train every method (MulSA V+A+T, V, V+A, V+T, A+T, Direct "
+        "Concat, Du et al.), evaluate each closed loop, and write report.md with our tables next to the "
+        "paper's, the paper's qualitative findings checked, and figures. Interrupted runs resume. Presets: "
+        + "; ".join(f"{k}: {p.description}" for k, p in PRESETS.items()),
+    )
+    rp.add_argument("--task", choices=["packing", "pouring", "all"], default="all")
+    grp = rp.add_mutually_exclusive_group()
+    grp.add_argument("--quick", action="store_const", const="quick", dest="preset",
+                     help="the quick preset (this 2-core machine, well under an hour)")
+    grp.add_argument("--preset", choices=list(PRESETS), default=None, help="quick | cpu | paper (default paper)")
+    rp.add_argument("--out", type=Path, default=Path("results"), help="results folder (default results/)")
+    rp.add_argument("--methods", nargs="+", default=None, choices=list(METHODS), metavar="METHOD",
+                    help="only these methods (default: all of the paper's): " + ", ".join(METHODS))
+    rp.add_argument("--workers", type=_positive_int, default=None, help="worker processes (default: cores)")
+    rp.add_argument("--scenario", type=Path, default=None, help="base scenario YAML (see diagrams/)")
+    rp.add_argument("--overwrite", action="store_true", help="accept a results folder made with another preset")
+    rp.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="mulsa",
@@ -210,6 +234,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_train_parser(sub)
     _add_teleop_parser(sub)
     _add_evaluate_parser(sub)
+    _add_reproduce_parser(sub)
     return parser
 
 
@@ -427,8 +452,24 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
+def cmd_reproduce(args) -> int:
+    from mulsa_drake.config import ConfigError, load_scenario
+    from mulsa_drake.data.store import DatasetError
+    from mulsa_drake.reproduce import reproduce
+
+    try:
+        base = load_scenario(args.scenario) if args.scenario else None
+        report = reproduce(args.task, args.preset or "paper", args.out, methods=args.methods, workers=args.workers,
+                           base=base, progress=not args.no_progress, overwrite=args.overwrite,
+                           log=lambda m: print(m, file=sys.stderr, flush=True))
+    except (ConfigError, DatasetError, ValueError) as e:
+        raise CliError(str(e)) from None
+    print(Path(report.report_path).read_text())
+    return 0
+
+
 COMMANDS = {"run": cmd_run, "collect": cmd_collect, "dataset": cmd_dataset, "train": cmd_train,
-            "teleop": cmd_teleop, "evaluate": cmd_evaluate}
+            "teleop": cmd_teleop, "evaluate": cmd_evaluate, "reproduce": cmd_reproduce}
 
 
 def main(argv: list[str] | None = None) -> int:

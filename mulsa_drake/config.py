@@ -55,6 +55,13 @@ class RobotParams:
     # Joint PD gains of the arm (implicit PD in the plant, at the plant rate).
     kp: list[float] = field(default_factory=lambda: [600.0, 600.0, 600.0, 600.0, 250.0, 150.0, 50.0])
     kd: list[float] = field(default_factory=lambda: [50.0, 50.0, 50.0, 50.0, 20.0, 12.0, 5.0])
+    # Optional Cartesian stiffness added at the TCP (control.arm.TcpStiffness), per [rx, ry, rz]
+    # (N m/rad) and [x, y, z] (N/m) in W, with integral action; 0 leaves a coordinate to the
+    # joint PD, all 0 (the default) adds nothing. Joint PD alone drags the TCP about 0.5 mm in
+    # +x and pitches the hand 0.12 deg per N of upward load on the held object; e.g.
+    # [1500, 1500, 0, 8e4, 8e4, 0] holds them within a few um / 0.001 deg (z and yaw keep the
+    # joint PD's compliance). See docs/gelsight.md, 'In the packing station'.
+    tcp_stiffness: list[float] = field(default_factory=lambda: [0.0] * 6)
     grip_force: float = 20.0  # N, normal force of each finger on the held object
     # Differential IK.
     diff_ik_rate_hz: float = 200.0
@@ -66,6 +73,8 @@ class RobotParams:
     def validate(self) -> None:
         if len(self.kp) != 7 or len(self.kd) != 7:
             raise ConfigError(f"robot.kp and robot.kd need 7 values each, got {len(self.kp)} and {len(self.kd)}")
+        if len(self.tcp_stiffness) != 6 or any(not (k >= 0 and math.isfinite(k)) for k in self.tcp_stiffness):
+            raise ConfigError(f"robot.tcp_stiffness needs 6 non-negative values, got {self.tcp_stiffness}")
         _check_positive("robot.grip_force", self.grip_force)
         if self.grip_force > 70.0:
             raise ConfigError(f"robot.grip_force={self.grip_force} N exceeds the Panda hand's continuous 70 N")

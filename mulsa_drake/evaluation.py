@@ -125,9 +125,14 @@ def check_task_supported(task: str) -> None:
 
 
 def scenario_for(base: Scenario, condition: str) -> Scenario:
+    """The scenario of one evaluation condition. Pouring trials are test trials: the fixed
+    cup is shifted from its training position (``PouringParams.test_shift_range``)."""
     from mulsa_drake.data.collect import scenario_for as _sf
 
-    return _sf(base, condition)
+    sc = _sf(base, condition)
+    if sc.task == "pouring":
+        sc.pouring.test_trial = True
+    return sc
 
 
 # ------------------------------------------------------------------ one trial

@@ -71,13 +71,14 @@ from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlantConfig
 from pydrake.multibody.tree import PdControllerGains
 from pydrake.systems.framework import DiagramBuilder, LeafSystem
-from pydrake.systems.primitives import ConstantVectorSource, Demultiplexer, Multiplexer
+from pydrake.systems.primitives import Adder, ConstantVectorSource, Demultiplexer, Multiplexer
 
 from mulsa_drake import geometry as g
 from mulsa_drake.config import Scenario
 from mulsa_drake.control.arm import (
     ControlModel,
     PoseToBus,
+    TcpStiffness,
     make_control_model,
     make_diff_ik,
     make_gravity_compensation,
@@ -228,7 +229,19 @@ def build_station(scenario: Scenario, *, meshcat: Meshcat | None = None) -> Stat
     builder.Connect(mux.get_output_port(), plant.get_desired_state_input_port(arm))
     gravity = builder.AddSystem(make_gravity_compensation(control_model))
     builder.Connect(plant.get_state_output_port(arm), gravity.get_input_port_estimated_state())
-    builder.Connect(gravity.get_output_port_generalized_force(), plant.get_actuation_input_port(arm))
+    arm_torque = gravity.get_output_port_generalized_force()
+    tcp_stiffness = None
+    if any(k > 0 for k in scenario.robot.tcp_stiffness):
+        tcp_stiffness = builder.AddNamedSystem("tcp_stiffness", TcpStiffness(
+            control_model, scenario.robot.tcp_stiffness, rate_hz=scenario.robot.diff_ik_rate_hz))
+        builder.Connect(plant.get_state_output_port(arm), tcp_stiffness.GetInputPort("estimated_state"))
+        builder.Connect(diff_ik.GetOutputPort("commanded_position"),
+                        tcp_stiffness.GetInputPort("commanded_position"))
+        arm_adder = builder.AddNamedSystem("arm_torque", Adder(2, 7))
+        builder.Connect(arm_torque, arm_adder.get_input_port(0))
+        builder.Connect(tcp_stiffness.get_output_port(), arm_adder.get_input_port(1))
+        arm_torque = arm_adder.get_output_port()
+    builder.Connect(arm_torque, plant.get_actuation_input_port(arm))
     posture = builder.AddNamedSystem("nominal_posture", ConstantVectorSource(np.asarray(g.PANDA_READY_Q)))
     builder.Connect(posture.get_output_port(), diff_ik.GetInputPort("nominal_posture"))
 
@@ -244,6 +257,8 @@ def build_station(scenario: Scenario, *, meshcat: Meshcat | None = None) -> Stat
     )
     builder.Connect(plant.get_body_poses_output_port(), tcp_pose.get_input_port())
     systems = {"gripper": gripper, "tcp_pose": tcp_pose, "gravity": gravity, "mux": mux}
+    if tcp_stiffness is not None:
+        systems["tcp_stiffness"] = tcp_stiffness
 
     builder.ExportInput(command.GetInputPort("action"), "action")
     builder.ExportInput(gripper.GetInputPort("grip"), "panda_hand.grip")

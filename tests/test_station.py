@@ -106,3 +106,55 @@ def test_peg_stays_in_the_grasp_at_5_cm_per_second(packing_scenario_factory):
     assert max(speeds) > 0.045  # it really moved at about 5 cm/s
     assert max(e["slip"] for e in probe.log) < 1e-3
     assert max(e["tilt_deg"] for e in probe.log) < 1.0
+
+
+@pytest.mark.parametrize("stiffness", [None, [1500.0, 1500.0, 0.0, 8.0e4, 8.0e4, 0.0]])
+def test_tcp_stiffness_holds_the_tcp_sideways_under_an_upward_load(packing_scenario_factory, stiffness):
+    """A 10 N upward push on the held peg's tip (held still): joint PD alone lets the TCP yield
+    millimetres sideways (+x) and pitch the hand; with ``robot.tcp_stiffness`` it settles on its
+    commanded x, y (1 um) and tool axis (0.001 deg) while still yielding upwards."""
+    from pydrake.math import RigidTransform
+    from pydrake.multibody.math import SpatialForce
+    from pydrake.multibody.plant import ExternallyAppliedSpatialForce
+
+    sc = packing_scenario_factory()
+    if stiffness is not None:
+        sc.robot.tcp_stiffness = stiffness
+    st = build_station(sc.validate())
+    task = packing.PackingTask(sc)
+    log = []
+
+    class _Push:
+        def reset(self, s, ctx, seed):
+            info = task.reset(s, ctx, seed)
+            push = ExternallyAppliedSpatialForce()
+            push.body_index = s.scene.object_body.index()
+            push.p_BoBq_B = [0.0, 0.0, s.scene.object_half_length]
+            push.F_Bq_W = SpatialForce(np.zeros(3), [0.0, 0.0, 10.0])
+            s.plant.get_applied_spatial_force_input_port().FixValue(
+                s.plant.GetMyMutableContextFromRoot(ctx), [push])
+            return info
+
+        def check(self, s, ctx):
+            return None
+
+        def time_limit(self, s):
+            return 1.5
+
+    def tick(ctx):
+        sctx = st.diagram.GetMyContextFromRoot(ctx)
+        # Eval returns the cache entries: copy them.
+        log.append([RigidTransform(st.diagram.GetOutputPort(f"panda.tcp_pose_{w}").Eval(sctx))
+                    for w in ("measured", "commanded")])
+
+    EpisodeLoop(st, ActionSequencePolicy(np.zeros((15, 3))), _Push()).run(0, on_tick=tick)
+    X, X_cmd = log[-1]
+    dp = X.translation() - X_cmd.translation()
+    tilt = np.degrees(np.arccos(np.clip(X.rotation().col(2) @ X_cmd.rotation().col(2), -1, 1)))
+    msg = f"TCP off its command by {np.round(dp * 1e3, 4)} mm, tilted {tilt:.4f} deg"
+    assert dp[2] > 1e-3, msg  # z stays with the joint PD: it yields upwards
+    if stiffness is None:
+        assert dp[0] > 2e-3 and tilt > 0.3, msg
+    else:
+        assert np.abs(dp[:2]).max() < 1e-6 and tilt < 1e-3, msg
+    print("\n" + msg)

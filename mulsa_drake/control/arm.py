@@ -182,3 +182,107 @@ def solve_tcp_ik(model: ControlModel, X_WT: RigidTransform, q_seed: np.ndarray,
             (X.rotation().inverse() @ X_WT.rotation()).ToAngleAxis().angle() > 1e-2:
         raise ValueError(f"TCP pose {X_WT.translation()} is out of the arm's reach")
     return q
+
+
+class TcpStiffness(LeafSystem):
+    """Cartesian stiffness at the TCP on top of the joint PD: holds the hand's orientation and
+    its horizontal position against contact loads.
+
+    Joint PD alone gives the TCP a coupled compliance: an upward load on the held object
+    (1 N) also moves the TCP about 0.5 mm in +x and pitches the hand about 0.12 deg, so a peg
+    whose tip sticks on a shelf is dragged sideways in the grasp whatever the shelf's own
+    moment. This adds a wrench at the TCP, mapped to joint torques through the Jacobian:
+
+        w = K_p (J dq) + D (J dv) + w_i,    dq = q_commanded - q,  dv = v_commanded - v,
+        tau = J^T w,
+
+    per TCP coordinate [rx, ry, rz, x, y, z] in W. v_commanded is the change of q_commanded
+    over the last ``rate_hz`` period (diff IK's velocity output is direct feedthrough of the
+    goal, too costly to read at every plant step). The integral term w_i (updated at
+    ``rate_hz``, time constant ``integral_time`` s, clipped to ``integral_limit``) removes the
+    steady yield; J dq is corrected at ``rate_hz`` to the exact pose error of the TCP at q from
+    the TCP at q_commanded, so what the integral removes is the error itself, not only its
+    linearisation. A gain of 0 leaves a coordinate to the joint PD alone (the config's
+    suggestion leaves z, so the arm still yields upwards on contact, and the yaw). The
+    Jacobian is the control model's at the measured q, refreshed at ``rate_hz``. The torques
+    are explicit (applied at each plant step), so the gains must stay where the plant step is
+    stable for the Panda's TCP inertia (checked at 2 ms): the damping is ``damping_ratio`` of
+    critical for the TCP's operational-space inertia at ``q_nominal`` (diagonal), on the
+    translations only (explicit rotational damping acts on the light wrist and is unstable at
+    2 ms; the wrist joints' implicit PD damps the rotations).
+
+    Ports: inputs ``estimated_state`` (14), ``commanded_position`` (7); output
+    ``generalized_force`` (7, N m).
+    """
+
+    def __init__(self, model: ControlModel, stiffness, *, rate_hz: float, damping_ratio: float = 0.4,
+                 integral_time: float = 0.02, integral_limit=(5.0, 5.0, 5.0, 30.0, 30.0, 30.0),
+                 q_nominal=None):
+        super().__init__()
+        self._model = model
+        self._plant = model.plant
+        self._ctx = self._plant.CreateDefaultContext()
+        self._kp = np.asarray(stiffness, float)
+        if self._kp.shape != (6,) or (self._kp < 0).any():
+            raise ValueError(f"TCP stiffness needs 6 non-negative values, got {stiffness}")
+        self._period = 1.0 / rate_hz
+        self._ti = float(integral_time)
+        self._wmax = np.asarray(integral_limit, float)
+        q0 = np.asarray(g.PANDA_READY_Q if q_nominal is None else q_nominal, float)
+        J0 = self._jacobian(q0)
+        M = self._plant.CalcMassMatrix(self._ctx)
+        lam = np.diag(np.linalg.inv(J0 @ np.linalg.solve(M, J0.T)))
+        self._kd = 2.0 * damping_ratio * np.sqrt(self._kp * lam)
+        self._kd[:3] = 0.0
+        self.DeclareVectorInputPort("estimated_state", 14)
+        self.DeclareVectorInputPort("commanded_position", 7)
+        # State: [integral wrench (6); pose error - J dq (6); q_commanded (7), its rate (7);
+        # Jacobian (42, row-major)].
+        self._state = self.DeclareDiscreteState(np.concatenate([np.zeros(12), q0, np.zeros(7), J0.ravel()]))
+        self.DeclarePeriodicDiscreteUpdateEvent(self._period, 0.0, self._update)
+        self.DeclareVectorOutputPort("generalized_force", 7, self._calc,
+                                     prerequisites_of_calc={self.all_input_ports_ticket(),
+                                                            self.discrete_state_ticket(self._state)})
+
+    def _jacobian(self, q: np.ndarray) -> np.ndarray:
+        self._plant.SetPositions(self._ctx, q)
+        return self._plant.CalcJacobianSpatialVelocity(
+            self._ctx, JacobianWrtVariable.kV, self._model.tcp_frame, np.zeros(3),
+            self._plant.world_frame(), self._plant.world_frame())
+
+    def reset(self, context, q: np.ndarray) -> None:
+        """Zeroes the integral and takes the Jacobian at q (an episode start)."""
+        q = np.asarray(q, float)
+        context.get_mutable_discrete_state(self._state).SetFromVector(
+            np.concatenate([np.zeros(12), q, np.zeros(7), self._jacobian(q).ravel()]))
+
+    def _error(self, context, J, v_cmd):
+        x = self.get_input_port(0).Eval(context)
+        dq = self.get_input_port(1).Eval(context) - x[:7]
+        return J @ dq, J @ (v_cmd - x[7:])
+
+    def _pose_error(self, q: np.ndarray, q_cmd: np.ndarray) -> np.ndarray:
+        frame = self._model.tcp_frame
+        self._plant.SetPositions(self._ctx, q_cmd)
+        X_cmd = frame.CalcPoseInWorld(self._ctx)
+        self._plant.SetPositions(self._ctx, q)
+        X = frame.CalcPoseInWorld(self._ctx)
+        aa = (X_cmd.rotation() @ X.rotation().inverse()).ToAngleAxis()
+        return np.concatenate([aa.axis() * aa.angle(), X_cmd.translation() - X.translation()])
+
+    def _update(self, context, state):
+        s = context.get_discrete_state(self._state).get_value()
+        q = self.get_input_port(0).Eval(context)[:7]
+        q_cmd = self.get_input_port(1).Eval(context)
+        J = self._jacobian(q)
+        e = self._pose_error(q, q_cmd)
+        w_i = np.clip(s[:6] + self._kp * e * (self._period / self._ti), -self._wmax, self._wmax)
+        v_cmd = (q_cmd - s[12:19]) / self._period
+        state.get_mutable_vector(self._state).SetFromVector(
+            np.concatenate([w_i, e - J @ (q_cmd - q), q_cmd, v_cmd, J.ravel()]))
+
+    def _calc(self, context, output):
+        s = context.get_discrete_state(self._state).get_value()
+        J = s[26:].reshape(6, 7)
+        e, V = self._error(context, J, s[19:26])
+        output.SetFromVector(J.T @ (self._kp * (e + s[6:12]) + self._kd * V + s[:6]))

@@ -225,6 +225,9 @@ def set_grasped_start(station, root_context, X_WT: RigidTransform) -> np.ndarray
     plant.SetFreeBodySpatialVelocity(pctx, scene.object_body, _zero_velocity())
     station.command.set_start_pose(station.command.GetMyMutableContextFromRoot(root_context), X_WT_actual)
     station.diff_ik.set_initial_position(station.diff_ik.GetMyMutableContextFromRoot(root_context), q)
+    if "tcp_stiffness" in station.systems:
+        stiff = station.systems["tcp_stiffness"]
+        stiff.reset(stiff.GetMyMutableContextFromRoot(root_context), q)
     return q
 
 

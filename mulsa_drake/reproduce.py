@@ -1,0 +1,595 @@
+"""The whole study in one call: demonstrations -> every method trained -> closed-loop
+evaluation -> one report with our tables next to the paper's (``mulsa reproduce``).
+
+``reproduce(["packing", "pouring"], "quick", "results/")`` runs, per task, in ``out``:
+
+* ``data/<task>/`` (and ``data/real_objects/`` for Table 2): scripted-expert demonstrations
+  (:func:`mulsa_drake.data.collect.collect`, the paper's 10 per packing base, 10 for pouring
+  over both initial masses);
+* ``runs/<task>/<method>/``: one behaviour-cloning run per method
+  (:func:`mulsa_drake.learning.train.train`): MulSA V+A+T, V, V+A, V+T, A+T (packing only:
+  the paper's Table 3 has no A+T row), Direct Concat, Du et al.;
+* ``eval/<task>/<method>/``: closed-loop trials of each run's best checkpoint
+  (:func:`mulsa_drake.evaluation.evaluate`; seeds disjoint from the demonstrations; pouring
+  test trials with the fixed cup shifted);
+* ``report.md``, ``report.json`` and ``figures/``: Table 1 / 2 / 3 with the paper's numbers
+  beside ours (95 % Wilson intervals for success rates), the qualitative findings the
+  paper reports checked against our numbers, bar charts, and Fig. 5 (attention per
+  modality over a MulSA trial).
+
+Presets (:data:`PRESETS`): ``quick`` (this 2-core CPU machine, well under an hour: small
+conv encoders on 64 x 48 frames, few epochs, 2 trials per condition, no Table 2), ``cpu``
+(a few hours here: 10 trials, Table 2, more epochs) and ``paper`` (the paper's model and
+training on a GPU, 10 trials). The report says which preset made it.
+
+Interrupted runs resume: the datasets resume episode by episode, training from its
+``last`` checkpoint, and evaluations that finished are kept (``eval/.../trials.json``).
+The preset is stored in ``reproduce.json``; resuming with another preset is refused.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from mulsa_drake import geometry as g
+from mulsa_drake.config import Scenario
+from mulsa_drake.io import write_bytes_atomic, write_text_atomic
+
+TASKS = ("packing", "pouring")
+
+#: method key -> (model method, modalities), the paper's seven rows.
+METHODS: dict[str, tuple[str, str]] = {
+    "mulsa_vat": ("mulsa", "vat"),
+    "mulsa_v": ("mulsa", "v"),
+    "mulsa_va": ("mulsa", "va"),
+    "mulsa_vt": ("mulsa", "vt"),
+    "mulsa_at": ("mulsa", "at"),
+    "direct_concat": ("direct_concat", "vat"),
+    "du_lstm": ("du_lstm", "vat"),
+}
+LABELS = {"mulsa_vat": "MulSA (V+A+T)", "mulsa_v": "MulSA (V)", "mulsa_va": "MulSA (V+A)",
+          "mulsa_vt": "MulSA (V+T)", "mulsa_at": "MulSA (A+T)", "direct_concat": "Direct Concat",
+          "du_lstm": "Du et al."}
+#: Rows of each table, in the paper's order.
+TABLE_METHODS = {
+    "packing": ("direct_concat", "du_lstm", "mulsa_v", "mulsa_va", "mulsa_vt", "mulsa_at", "mulsa_vat"),
+    "pouring": ("direct_concat", "du_lstm", "mulsa_v", "mulsa_va", "mulsa_vt", "mulsa_vat"),
+    "real_objects": ("direct_concat", "du_lstm", "mulsa_vat"),
+}
+POURING_MASSES = ("mass_60", "mass_100")
+
+# The paper's numbers (FACTS.md): Table 1 per base, Table 2, Table 3 mean (std) per mass.
+PAPER_TABLE1 = {
+    "direct_concat": (0.90, 0.50, 0.00, 1.00), "du_lstm": (0.50, 0.30, 0.50, 0.60),
+    "mulsa_v": (0.00, 0.00, 0.00, 1.00), "mulsa_va": (0.80, 1.00, 0.10, 0.50),
+    "mulsa_vt": (0.00, 1.00, 1.00, 1.00), "mulsa_at": (0.20, 1.00, 1.00, 1.00),
+    "mulsa_vat": (1.00, 1.00, 1.00, 1.00),
+}
+PAPER_TABLE2 = {"direct_concat": 0.60, "du_lstm": 0.30, "mulsa_vat": 0.80}
+PAPER_TABLE3 = {  # (60 g mean, std), (100 g mean, std), average
+    "direct_concat": ((2.24, 1.34), (2.69, 1.85), 2.46), "du_lstm": ((7.35, 3.59), (2.70, 2.19), 5.02),
+    "mulsa_v": ((20.87, None), (60.87, None), 40.87), "mulsa_va": ((8.89, 0.96), (21.51, 6.33), 15.20),
+    "mulsa_vt": ((2.81, 1.30), (8.35, 1.14), 5.58), "mulsa_vat": ((1.06, 0.83), (1.76, 1.16), 1.41),
+}
+
+
+class ReproduceError(ValueError):
+    """Bad reproduce input (unknown task / preset / method, a run folder of another preset)."""
+
+
+@dataclass
+class ReproducePreset:
+    """What one reproduction runs. ``train`` holds :func:`make_train_config` overrides."""
+
+    name: str
+    description: str
+    packing_demos_per_base: int = 10
+    pouring_demos: int = 10
+    real_objects: bool = True  # Table 2: real-object demos, its three methods, evaluation
+    packing_trials_per_base: int = 10
+    pouring_trials_per_mass: int = 10
+    train_quick: bool = False  # start from make_train_config's quick config
+    train: dict = field(default_factory=dict)
+    packing_time_limit: float | None = None  # s; evaluation trials only (None: the scenario's)
+    pouring_time_limit: float | None = None
+    videos: int = 1  # sensor videos of the first trials of MulSA (V+A+T)
+    replays: int = 1  # Meshcat HTML replays of the first trials of MulSA (V+A+T)
+    # Smoke-test knobs (the tests' toy budget): cut demonstrations short and keep them even
+    # though the expert did not finish.
+    demo_time_limit: float | None = None
+    keep_failed: bool = False
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+PRESETS: dict[str, ReproducePreset] = {
+    "quick": ReproducePreset(
+        name="quick",
+        description=("reduced settings for a 2-core CPU: small 4-layer conv encoders instead of "
+                     "ResNet-18, frames 70 x 52 cropped to 64 x 48, D = 64, MLP (256, 256), 6 epochs, "
+                     "2 closed-loop trials per condition, no Table 2"),
+        real_objects=False, packing_trials_per_base=2, pouring_trials_per_mass=2, train_quick=True,
+        train=dict(encoder="small_cnn", epochs=6, lr=1e-3, early_stopping_patience=None,
+                   class_weighting=True, num_threads=2, coord_conv=True),
+        packing_time_limit=30.0, pouring_time_limit=40.0, videos=1, replays=1),
+    "cpu": ReproducePreset(
+        name="cpu",
+        description=("a fuller CPU run (a few hours on 2 cores): small conv encoders on the paper's "
+                     "140 x 105 -> 128 x 96 frames, D = 128, MLP (512, 512), 20 epochs, 10 trials "
+                     "per condition, Table 2"),
+        train_quick=False,
+        train=dict(encoder="small_cnn", feature_dim=128, mlp_hidden=(512, 512), lstm_hidden=128,
+                   epochs=20, lr=5e-4, early_stopping_patience=6, class_weighting=True, coord_conv=True),
+        videos=2, replays=2),
+    "paper": ReproducePreset(
+        name="paper",
+        description=("the paper's configuration (for a GPU): one ResNet-18 per modality, 140 x 105 -> "
+                     "128 x 96 frames, D = 256, 8 heads, MLP (1024, 1024), 60 epochs with early stopping, "
+                     "10 demonstrations per condition, 10 trials per condition, Table 2"),
+        train_quick=False, train=dict(class_weighting=True), videos=4, replays=4),
+}
+
+
+@dataclass
+class MethodResult:
+    task: str  # packing | pouring | real_objects
+    method: str
+    trials: list = field(default_factory=list)  # TrialResult dicts
+    train: dict = field(default_factory=dict)  # best epoch, accuracy, epochs, wall s
+    eval_dir: str = ""
+    wall_time: float = 0.0
+
+
+@dataclass
+class ReproduceReport:
+    out: str
+    preset: str
+    results: list = field(default_factory=list)  # MethodResult
+    findings: list = field(default_factory=list)  # (text, holds: bool | None, evidence)
+    stage_times: dict = field(default_factory=dict)
+    wall_time: float = 0.0
+    report_path: str = ""
+
+
+# ------------------------------------------------------------------ helpers
+def resolve_preset(preset: str | ReproducePreset) -> ReproducePreset:
+    if isinstance(preset, ReproducePreset):
+        return preset
+    if preset not in PRESETS:
+        raise ReproduceError(f"unknown preset {preset!r}; allowed: {', '.join(PRESETS)}")
+    return PRESETS[preset]
+
+
+def resolve_tasks(task: str | list[str]) -> list[str]:
+    tasks = list(TASKS) if task == "all" else [task] if isinstance(task, str) else list(task)
+    bad = [t for t in tasks if t not in TASKS]
+    if bad or not tasks:
+        raise ReproduceError(f"unknown task {bad[0] if bad else task!r}; allowed: packing, pouring, all")
+    return tasks
+
+
+def methods_for(task: str, methods: list[str] | None) -> list[str]:
+    rows = list(TABLE_METHODS[task])
+    if methods is None:
+        return rows
+    bad = [m for m in methods if m not in METHODS]
+    if bad:
+        raise ReproduceError(f"unknown method {bad[0]!r}; allowed: {', '.join(METHODS)}")
+    return [m for m in rows if m in methods]
+
+
+def _stored_preset_check(out: Path, preset: ReproducePreset, overwrite: bool) -> None:
+    marker = out / "reproduce.json"
+    want = json.loads(json.dumps(preset.to_dict()))
+    if marker.is_file() and not overwrite:
+        have = json.loads(marker.read_text()).get("preset")
+        if have != want:
+            diff = sorted(k for k in set(have or {}) | set(want) if (have or {}).get(k) != want.get(k))
+            raise ReproduceError(f"{out} holds a reproduction with another preset (fields {diff} differ); "
+                                 "use another --out or --overwrite")
+    write_text_atomic(marker, json.dumps({"preset": want}, indent=1))
+
+
+def _conditions(task: str) -> list[str]:
+    if task == "packing":
+        return list(g.PRINTED_BASES)
+    if task == "real_objects":
+        return ["real_objects"]
+    return list(POURING_MASSES)
+
+
+def _scenario(task: str, base: Scenario | None) -> Scenario:
+    import copy
+
+    sc = copy.deepcopy(base) if base is not None else Scenario()
+    sc.task = "pouring" if task == "pouring" else "packing"
+    return sc
+
+
+def _eval_scenario(task: str, base: Scenario | None, preset: ReproducePreset) -> Scenario:
+    sc = _scenario(task, base)
+    if sc.task == "pouring":
+        sc.pouring.test_trial = True  # the paper: fixed cup slightly shifted in test trials
+        if preset.pouring_time_limit is not None:
+            sc.pouring.time_limit = preset.pouring_time_limit
+    elif preset.packing_time_limit is not None:
+        sc.packing.time_limit = preset.packing_time_limit
+    return sc.validate()
+
+
+# ------------------------------------------------------------------ stages
+def collect_stage(task: str, out: Path, preset: ReproducePreset, base: Scenario | None, workers, progress,
+                  log) -> Path:
+    from mulsa_drake.data.collect import collect
+
+    path = out / "data" / task
+    n = preset.pouring_demos if task == "pouring" else preset.packing_demos_per_base
+    conds = _conditions(task)
+    per_cond = n if task != "pouring" else max(1, math.ceil(n / len(conds)))
+    sc = _scenario(task, base)
+    if preset.demo_time_limit is not None:
+        (sc.pouring if sc.task == "pouring" else sc.packing).time_limit = preset.demo_time_limit
+    rep = collect(sc.validate(), conds, per_cond, path, workers=workers, progress=progress,
+                  keep_failed=preset.keep_failed)
+    log(f"[{task}] demonstrations: {sum(rep.successes.values())} in {path} "
+        f"({rep.new_episodes} new, expert success {rep.success_rate:.2f}, {rep.wall_time:.0f} s)")
+    return path
+
+
+def _train_config(method: str, task: str, preset: ReproducePreset, progress: bool):
+    from mulsa_drake.learning.train import make_train_config
+
+    kind, mods = METHODS[method]
+    kw = dict(preset.train)
+    kw.setdefault("progress", progress)
+    return make_train_config(kind, mods, quick=preset.train_quick, task="pouring" if task == "pouring" else "packing",
+                             **kw)
+
+
+def _finished(run: Path, epochs: int) -> dict | None:
+    """The training state of a run that has finished (all epochs or stopped early), else None."""
+    from mulsa_drake.learning.checkpoint import read_meta
+
+    if not (run / "last.json").is_file() or not (run / "best.json").is_file():
+        return None
+    st = read_meta(run / "last").get("train_state") or {}
+    if st.get("stopped_early") or int(st.get("epoch", 0)) >= epochs:
+        return st
+    return None
+
+
+def train_stage(task: str, method: str, data: Path, out: Path, preset: ReproducePreset, progress, log,
+                episodes_cache: dict) -> dict:
+    from mulsa_drake.data.training import load_training_episodes
+    from mulsa_drake.learning.train import train
+
+    cfg = _train_config(method, task, preset, progress)
+    run = out / "runs" / task / method
+    done = _finished(run, cfg.epochs)
+    if done is not None:
+        log(f"[{task}] {LABELS[method]}: trained earlier (best epoch {done.get('best_epoch')})")
+        return {"best_epoch": done.get("best_epoch"), "best_metric": done.get("best_metric"),
+                "epochs": done.get("epoch"), "wall_s": None, "run": str(run)}
+    key = (str(data), cfg.window.camera_resize_wh, cfg.window.tactile_resize_wh)
+    if key not in episodes_cache:
+        episodes_cache.clear()  # one dataset in memory at a time
+        episodes_cache[key] = load_training_episodes(data, camera_wh=cfg.window.camera_resize_wh,
+                                                     tactile_wh=cfg.window.tactile_resize_wh,
+                                                     include_failed=preset.keep_failed)
+    t0 = time.perf_counter()
+    res = train(cfg, episodes_cache[key], run, resume=True)
+    wall = time.perf_counter() - t0
+    log(f"[{task}] {LABELS[method]}: trained {res.epochs_run} epochs in {wall:.0f} s, best "
+        f"{'validation' if cfg.val_fraction else 'train'} accuracy {res.best_metric:.3f} (epoch {res.best_epoch})")
+    return {"best_epoch": res.best_epoch, "best_metric": res.best_metric, "epochs": res.epochs_run,
+            "wall_s": round(wall, 1), "run": str(run)}
+
+
+def evaluate_stage(task: str, method: str, out: Path, preset: ReproducePreset, base: Scenario | None, workers,
+                   progress, log) -> MethodResult:
+    from mulsa_drake.evaluation import evaluate
+
+    ev = out / "eval" / task / method
+    conds = _conditions(task)
+    n = preset.pouring_trials_per_mass if task == "pouring" else preset.packing_trials_per_base
+    done = ev / "trials.json"
+    if done.is_file():
+        stored = json.loads(done.read_text())
+        trials = stored.get("trials", [])
+        if len(trials) == n * len(conds) and {t["condition"] for t in trials} == set(conds):
+            log(f"[{task}] {LABELS[method]}: evaluated earlier")
+            return MethodResult(task, method, trials, eval_dir=str(ev), wall_time=stored.get("wall_time", 0.0))
+    media = method == "mulsa_vat"
+    rep = evaluate(out / "runs" / task / method, _eval_scenario(task, base, preset), conds, n, ev,
+                   workers=workers, videos=preset.videos if media else 0, replays=preset.replays if media else 0,
+                   progress=progress)
+    log(f"[{task}] {LABELS[method]}: {sum(r.success for r in rep.trials)}/{len(rep.trials)} successful trials "
+        f"in {rep.wall_time:.0f} s")
+    return MethodResult(task, method, [dataclasses.asdict(r) for r in rep.trials], eval_dir=str(ev),
+                        wall_time=rep.wall_time)
+
+
+# ------------------------------------------------------------------ the study
+def reproduce(task: str | list[str] = "all", preset: str | ReproducePreset = "quick", out: str | Path = "results",
+              *, methods: list[str] | None = None, workers: int | None = None, base: Scenario | None = None,
+              progress: bool = True, overwrite: bool = False,
+              log: Callable[[str], Any] = print) -> ReproduceReport:
+    """Runs the study (see the module docstring) and writes ``out/report.md``."""
+    tasks = resolve_tasks(task)
+    pr = resolve_preset(preset)
+    if workers is not None and workers < 1:
+        raise ReproduceError(f"workers must be >= 1, got {workers}")
+    for t in tasks:
+        methods_for(t, methods)  # validates names before any work
+    outp = Path(out)
+    if outp.exists() and not outp.is_dir():
+        raise ReproduceError(f"--out {str(outp)!r} exists and is not a folder")
+    outp.mkdir(parents=True, exist_ok=True)
+    _stored_preset_check(outp, pr, overwrite)
+    report = ReproduceReport(out=str(outp), preset=pr.name)
+    t_all = time.perf_counter()
+    groups = []
+    for t in tasks:
+        groups.append(t)
+        if t == "packing" and pr.real_objects:
+            groups.append("real_objects")
+    cache: dict = {}
+    for grp in groups:
+        t0 = time.perf_counter()
+        data = collect_stage(grp, outp, pr, base, workers, progress, log)
+        report.stage_times[f"{grp}.collect"] = round(time.perf_counter() - t0, 1)
+        t0 = time.perf_counter()
+        rows = methods_for("pouring" if grp == "pouring" else grp, methods)
+        trained = {m: train_stage(grp, m, data, outp, pr, progress, log, cache) for m in rows}
+        cache.clear()
+        report.stage_times[f"{grp}.train"] = round(time.perf_counter() - t0, 1)
+        t0 = time.perf_counter()
+        for m in rows:
+            res = evaluate_stage(grp, m, outp, pr, base, workers, progress, log)
+            res.train = trained[m]
+            report.results.append(res)
+        report.stage_times[f"{grp}.evaluate"] = round(time.perf_counter() - t0, 1)
+    report.wall_time = time.perf_counter() - t_all
+    report.findings = check_findings(report.results)
+    report.report_path = str(write_report(outp, pr, report))
+    log(f"report: {report.report_path} ({report.wall_time / 60:.1f} min)")
+    return report
+
+
+# ------------------------------------------------------------------ numbers
+def _by(results: list[MethodResult], task: str) -> dict[str, MethodResult]:
+    return {r.method: r for r in results if r.task == task}
+
+
+def success_rate(res: MethodResult, conditions=None) -> float:
+    ts = [t for t in res.trials if conditions is None or t["condition"] in conditions]
+    return float(np.mean([t["success"] for t in ts])) if ts else float("nan")
+
+
+def pouring_errors(res: MethodResult, condition=None) -> np.ndarray:
+    return np.array([t["metric"]["error_g"] for t in res.trials
+                     if "error_g" in t.get("metric", {}) and (condition is None or t["condition"] == condition)])
+
+
+def pouring_signed(res: MethodResult) -> np.ndarray:
+    from mulsa_drake.evaluation import POURING_TARGET_G
+
+    return np.array([t["metric"]["poured_g"] - POURING_TARGET_G for t in res.trials
+                     if "poured_g" in t.get("metric", {})])
+
+
+def check_findings(results: list[MethodResult]) -> list[tuple[str, bool | None, str]]:
+    """The paper's qualitative findings, each checked on our numbers: (finding, holds, evidence).
+    ``holds`` is None when the methods it needs were not run."""
+    out = []
+    pk, po = _by(results, "packing"), _by(results, "pouring")
+    hs, flat = ("hard_slanted", "soft_slanted"), ("back_flat", "left_flat")
+    if "mulsa_vat" in pk and len(pk) > 1:
+        avg = {m: success_rate(r) for m, r in pk.items()}
+        best = max(avg.values())
+        out.append(("Packing: MulSA (V+A+T) has the best average success",
+                    bool(avg["mulsa_vat"] >= best), _fmt_rates(avg)))
+    if "mulsa_vat" in po and len(po) > 1:
+        err = {m: float(np.mean(pouring_errors(r))) for m, r in po.items()}
+        out.append(("Pouring: MulSA (V+A+T) has the lowest mean weight error",
+                    bool(err["mulsa_vat"] <= min(err.values())), _fmt_err(err)))
+    if "mulsa_v" in pk and len(pk) > 1:
+        avg = {m: success_rate(r) for m, r in pk.items()}
+        out.append(("Packing: vision only (V) has the lowest average success",
+                    bool(avg["mulsa_v"] <= min(avg.values())), _fmt_rates(avg)))
+    if "mulsa_v" in po:
+        signed = pouring_signed(po["mulsa_v"])
+        mean = float(np.mean(signed)) if len(signed) else float("nan")
+        out.append(("Pouring: vision only (V) pours far too much (mean poured - 40 g > 10 g)",
+                    bool(mean > 10.0), f"V: mean poured - 40 g = {mean:+.1f} g"))
+    if "mulsa_vt" in pk and "mulsa_vat" in pk:
+        a, b = success_rate(pk["mulsa_vt"], hs), success_rate(pk["mulsa_vat"], hs)
+        per = {c: success_rate(pk["mulsa_vt"], [c]) for c in hs}
+        out.append(("Packing: without audio (V+T) the hard and soft slanted bumps get confused "
+                    "(V+T at least 0.25 below V+A+T on them)", bool(b - a >= 0.25),
+                    f"V+T {a:.2f} ({_fmt_rates(per)}) vs V+A+T {b:.2f} on hard/soft slanted"))
+    if "mulsa_va" in pk and "mulsa_vat" in pk:
+        a, b = success_rate(pk["mulsa_va"], flat), success_rate(pk["mulsa_vat"], flat)
+        per = {c: success_rate(pk["mulsa_va"], [c]) for c in flat}
+        out.append(("Packing: without touch (V+A) the flat bumps fail (V+A at least 0.25 below V+A+T on them)",
+                    bool(b - a >= 0.25), f"V+A {a:.2f} ({_fmt_rates(per)}) vs V+A+T {b:.2f} on back/left flat"))
+    return out
+
+
+def _fmt_rates(d: dict) -> str:
+    return ", ".join(f"{LABELS.get(k, k)} {v:.2f}" for k, v in d.items())
+
+
+def _fmt_err(d: dict) -> str:
+    return ", ".join(f"{LABELS.get(k, k)} {v:.2f} g" for k, v in d.items())
+
+
+# ------------------------------------------------------------------ report
+def _rate(res: MethodResult | None, conds) -> str:
+    from mulsa_drake.evaluation import wilson_interval
+
+    if res is None:
+        return "-"
+    ts = [t for t in res.trials if t["condition"] in conds]
+    if not ts:
+        return "-"
+    k, n = sum(t["success"] for t in ts), len(ts)
+    lo, hi = wilson_interval(k, n)
+    return f"{k / n:.2f} [{lo:.2f}, {hi:.2f}]"
+
+
+def _err(res: MethodResult | None, cond=None) -> str:
+    if res is None:
+        return "-"
+    e = pouring_errors(res, cond)
+    return f"{e.mean():.2f} +- {e.std():.2f}" if len(e) else "-"
+
+
+def _paper_err(v) -> str:
+    mean, std = v
+    return f"{mean:.2f}" + ("" if std is None else f" +- {std:.2f}")
+
+
+def format_tables(results: list[MethodResult]) -> str:
+    lines = []
+    pk = _by(results, "packing")
+    if pk:
+        bases = list(g.PRINTED_BASES)
+        n = {len([t for t in r.trials if t["condition"] == bases[0]]) for r in pk.values()}
+        lines += [f"### Table 1: packing success rate, ours [95 % Wilson interval] (paper); "
+                  f"{'/'.join(map(str, sorted(n)))} trials per base", "",
+                  "| method | " + " | ".join(bases) + " | average |", "|---" * (len(bases) + 2) + "|"]
+        for m in TABLE_METHODS["packing"]:
+            if m not in pk:
+                continue
+            paper = PAPER_TABLE1[m]
+            cells = [f"{_rate(pk[m], [b])} ({p:.2f})" for b, p in zip(bases, paper, strict=True)]
+            cells.append(f"{_rate(pk[m], bases)} ({np.mean(paper):.2f})")
+            lines.append(f"| {LABELS[m]} | " + " | ".join(cells) + " |")
+        lines.append("")
+    ro = _by(results, "real_objects")
+    if ro:
+        lines += ["### Table 2: real-object packing success rate, ours [95 % Wilson interval] (paper)", "",
+                  "| method | success |", "|---|---|"]
+        for m in TABLE_METHODS["real_objects"]:
+            if m in ro:
+                lines.append(f"| {LABELS[m]} | {_rate(ro[m], ['real_objects'])} ({PAPER_TABLE2[m]:.2f}) |")
+        lines.append("")
+    po = _by(results, "pouring")
+    if po:
+        lines += ["### Table 3: pouring mean |poured - 40 g| in g, ours mean +- std (paper)", "",
+                  "| method | 60 g | 100 g | average |", "|---|---|---|---|"]
+        for m in TABLE_METHODS["pouring"]:
+            if m not in po:
+                continue
+            p60, p100, pavg = PAPER_TABLE3[m]
+            lines.append(f"| {LABELS[m]} | {_err(po[m], 'mass_60')} ({_paper_err(p60)}) | "
+                         f"{_err(po[m], 'mass_100')} ({_paper_err(p100)}) | {_err(po[m])} ({pavg:.2f}) |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def _bar_figure(results: list[MethodResult], task: str, path: Path) -> Path | None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import io
+
+    import matplotlib.pyplot as plt
+
+    by = _by(results, task)
+    rows = [m for m in TABLE_METHODS[task] if m in by]
+    if not rows:
+        return None
+    fig, ax = plt.subplots(figsize=(8, 3.4), dpi=110)
+    x = np.arange(len(rows))
+    if task == "packing":
+        bases = list(g.PRINTED_BASES)
+        w = 0.8 / len(bases)
+        for i, b in enumerate(bases):
+            ours = [success_rate(by[m], [b]) for m in rows]
+            ax.bar(x + (i - 1.5) * w, ours, w, label=b)
+            ax.scatter(x + (i - 1.5) * w, [PAPER_TABLE1[m][i] for m in rows], marker="_", color="k", s=60,
+                       zorder=3, label="paper" if i == 0 else None)
+        ax.set_ylabel("success rate")
+        ax.set_ylim(0, 1.05)
+    else:
+        for i, cond in enumerate(POURING_MASSES):
+            w = 0.38
+            errs = [pouring_errors(by[m], cond) for m in rows]
+            ax.bar(x + (i - 0.5) * w, [e.mean() if len(e) else np.nan for e in errs], w,
+                   yerr=[e.std() if len(e) else 0 for e in errs], label=cond.replace("mass_", "") + " g", capsize=2)
+            ax.scatter(x + (i - 0.5) * w, [PAPER_TABLE3[m][i][0] for m in rows], marker="_", color="k", s=60,
+                       zorder=3, label="paper" if i == 0 else None)
+        ax.set_ylabel("|poured - 40 g| (g)")
+        ax.set_yscale("symlog", linthresh=2.0)
+    ax.set_xticks(x, [LABELS[m] for m in rows], rotation=20, fontsize=8)
+    ax.legend(fontsize=7, ncol=3)
+    ax.set_title(f"{task}: ours (bars) and the paper (black ticks)", fontsize=9)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    return write_bytes_atomic(path, buf.getvalue())
+
+
+def write_report(out: Path, preset: ReproducePreset, report: ReproduceReport) -> Path:
+    import shutil
+
+    from importlib.metadata import version
+
+    figs = out / "figures"
+    figs.mkdir(exist_ok=True)
+    lines = ["# MulSA in simulation: the study's tables, ours next to the paper's", "",
+             f"Preset **{preset.name}**: {preset.description}.",
+             "" if preset.name == "paper" else
+             "These are reduced settings, not the paper's: the numbers show the machinery and the "
+             "qualitative trends, with wide confidence intervals.", "",
+             f"Demonstrations: {preset.packing_demos_per_base} per packing base, {preset.pouring_demos} for "
+             f"pouring; trials: {preset.packing_trials_per_base} per base, {preset.pouring_trials_per_mass} "
+             f"per initial mass (seeds from 100000, disjoint from the demonstrations; pouring test trials "
+             f"with the fixed cup shifted). drake {version('drake')}, torch {version('torch')}.", "",
+             format_tables(report.results), "## The paper's qualitative findings, checked", ""]
+    for text, holds, evidence in report.findings:
+        mark = "holds" if holds else ("not run" if holds is None else "does NOT hold")
+        lines.append(f"- **{mark}**: {text}. {evidence}")
+    lines += ["", "## Figures", ""]
+    for task in ("packing", "pouring"):
+        f = _bar_figure(report.results, task, figs / f"{task}_methods.png")
+        if f is not None:
+            lines.append(f"![{task}](figures/{f.name})")
+    for r in report.results:
+        if r.method == "mulsa_vat":
+            for fig5 in sorted(Path(r.eval_dir).glob("fig5_*.png")):
+                dst = figs / f"fig5_{r.task}.png"
+                shutil.copyfile(fig5, dst)
+                lines.append(f"![Fig. 5 {r.task}](figures/{dst.name})")
+    lines += ["", "## Runs", "", "| task | method | train: best acc (epoch) | train s | eval s | eval folder |",
+              "|---|---|---|---|---|---|"]
+    for r in report.results:
+        acc = r.train.get("best_metric")
+        lines.append(f"| {r.task} | {LABELS[r.method]} | "
+                     f"{'-' if acc is None else f'{acc:.3f}'} ({r.train.get('best_epoch')}) | "
+                     f"{r.train.get('wall_s') or '-'} | {r.wall_time:.0f} | {Path(r.eval_dir).relative_to(out)} |")
+    lines += ["", "Stage wall times (s): " + ", ".join(f"{k} {v:.0f}" for k, v in report.stage_times.items())
+              + f"; total {report.wall_time / 60:.1f} min (this invocation; stages resumed from an earlier "
+              "run take ~0 s).", ""]
+    path = write_text_atomic(out / "report.md", "\n".join(lines))
+    summary = {"preset": preset.to_dict(), "wall_time_s": report.wall_time, "stage_times_s": report.stage_times,
+               "findings": [{"finding": t, "holds": h, "evidence": e} for t, h, e in report.findings],
+               "results": [dataclasses.asdict(r) for r in report.results]}
+    write_text_atomic(out / "report.json", json.dumps(summary, indent=1, default=str))
+    return path
+
+
+__all__ = ["reproduce", "PRESETS", "ReproducePreset", "ReproduceReport", "MethodResult", "METHODS",
+           "check_findings", "format_tables", "ReproduceError"]
