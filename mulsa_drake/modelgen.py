@@ -5,7 +5,9 @@ that the committed files equal what this module writes.
 
 * ``panda/panda_arm.urdf``: the Franka Panda arm from its published modified-DH
   kinematics, joint limits and link masses; link inertias are those of solid
-  cylinders (radius 5 cm) along each link's segment.
+  cylinders (radius 5 cm) along each link's segment. Meshcat draws each link as a
+  cylinder with sphere caps; the camera renders ``panda/meshes/link<i>_camera.obj``
+  instead, one low-poly capsule of the same size (far cheaper to render).
 * ``panda/panda_hand_gelsight.urdf``: the Panda hand, two prismatic fingers, and a
   GelSight pad on each fingertip (compliant-hydroelastic elastomer on a rigid
   backing) with its sensing frame ``gelsight_left`` / ``gelsight_right``.
@@ -63,8 +65,17 @@ def _cylinder_inertia(m: float, r: float, p0, p1) -> tuple[np.ndarray, np.ndarra
     return 0.5 * (p0 + p1), Ic
 
 
-def _capsule_visual(name: str, p0, p1, r: float, color: str) -> str:
-    """A cylinder (with sphere caps) from p0 to p1 as URDF visual elements."""
+# Visual elements the camera does not render (Meshcat shows them) and the ones only
+# the camera renders (see _capsule_obj).
+_NO_PERCEPTION = '      <drake:perception_properties enabled="false"/>\n'
+_NO_ILLUSTRATION = '      <drake:illustration_properties enabled="false"/>\n'
+
+
+def _capsule_visual(name: str, p0, p1, r: float, color: str, perception: bool = True) -> str:
+    """A cylinder (with sphere caps) from p0 to p1 as URDF visual elements.
+
+    ``perception=False`` keeps them out of the camera (illustration only)."""
+    extra = "" if perception else _NO_PERCEPTION
     p0, p1 = np.asarray(p0, float), np.asarray(p1, float)
     seg = p1 - p0
     L = float(np.linalg.norm(seg))
@@ -82,7 +93,7 @@ def _capsule_visual(name: str, p0, p1, r: float, color: str) -> str:
             f'      <origin xyz="{_v(mid)}" rpy="{_v(rpy)}"/>\n'
             f'      <geometry><cylinder radius="{_f(r)}" length="{_f(L)}"/></geometry>\n'
             f'      <material name="{name}_mat"><color rgba="{color}"/></material>\n'
-            "    </visual>\n"
+            f"{extra}    </visual>\n"
         )
     for k, p in enumerate((p0, p1)):
         out.append(
@@ -90,9 +101,74 @@ def _capsule_visual(name: str, p0, p1, r: float, color: str) -> str:
             f'      <origin xyz="{_v(p)}"/>\n'
             f'      <geometry><sphere radius="{_f(r)}"/></geometry>\n'
             f'      <material name="{name}_cap_mat"><color rgba="{color}"/></material>\n'
-            "    </visual>\n"
+            f"{extra}    </visual>\n"
         )
     return "".join(out)
+
+
+def _segment_frame(p0, p1) -> tuple[np.ndarray, np.ndarray, float]:
+    """Rotation whose z is along p0 -> p1, the midpoint and the length."""
+    p0, p1 = np.asarray(p0, float), np.asarray(p1, float)
+    seg = p1 - p0
+    L = float(np.linalg.norm(seg))
+    z = seg / L if L > 1e-6 else np.array([0.0, 0.0, 1.0])
+    x = np.cross([0, 0, 1.0], z) if abs(z[2]) < 0.99 else np.array([1.0, 0, 0])
+    x /= np.linalg.norm(x)
+    return np.column_stack([x, np.cross(z, x), z]), 0.5 * (p0 + p1), L
+
+
+# The camera's arm: one smooth capsule mesh per link in place of a cylinder and two
+# spheres. VTK tessellates every sphere finely (about 0.6 ms a frame each on llvmpipe),
+# so the 16 caps cost more than the rest of the arm; 32 x 18 facets look the same at the
+# camera's resolution.
+CAMERA_MESH_SEGMENTS = 32  # around the axis
+CAMERA_MESH_CAP_RINGS = 8  # per hemisphere, pole excluded
+
+
+def _capsule_obj(p0, p1, r: float, comment: str) -> str:
+    """Wavefront OBJ of a capsule (radius r) from p0 to p1, with smooth vertex normals."""
+    R, mid, L = _segment_frame(p0, p1)
+    n, k = CAMERA_MESH_SEGMENTS, CAMERA_MESH_CAP_RINGS
+    # Latitude rings from the -z pole to the +z pole; the two equators are the
+    # cylinder's ends (same normals, so the shading is continuous).
+    rings = [(-L / 2, -math.pi / 2 + math.pi / 2 * j / k) for j in range(1, k + 1)]
+    rings += [(L / 2, math.pi / 2 * j / k) for j in range(k)]
+    normals = [np.array([0.0, 0.0, -1.0])]
+    points = [np.array([0.0, 0.0, -L / 2 - r])]
+    for zc, lat in rings:
+        for a in range(n):
+            phi = 2 * math.pi * a / n
+            nv = np.array([math.cos(lat) * math.cos(phi), math.cos(lat) * math.sin(phi), math.sin(lat)])
+            normals.append(nv)
+            points.append(np.array([0.0, 0.0, zc]) + r * nv)
+    normals.append(np.array([0.0, 0.0, 1.0]))
+    points.append(np.array([0.0, 0.0, L / 2 + r]))
+
+    def ring(i: int, a: int) -> int:  # 1-based OBJ index
+        return 2 + i * n + a % n
+
+    top = len(points)
+    faces = [(1, ring(0, a + 1), ring(0, a)) for a in range(n)]
+    for i in range(len(rings) - 1):
+        for a in range(n):
+            q = (ring(i, a), ring(i, a + 1), ring(i + 1, a + 1), ring(i + 1, a))
+            faces += [(q[0], q[1], q[2]), (q[0], q[2], q[3])]
+    faces += [(ring(len(rings) - 1, a), ring(len(rings) - 1, a + 1), top) for a in range(n)]
+    out = [f"# Generated by mulsa_drake.modelgen: {comment} (link frame, m)."]
+    out += ["v " + " ".join(f"{round(c, 6) + 0.0:.6f}" for c in mid + R @ pt) for pt in points]
+    out += ["vn " + " ".join(f"{round(c, 5) + 0.0:.5f}" for c in R @ nv) for nv in normals]
+    out += [f"f {a}//{a} {b}//{b} {c}//{c}" for a, b, c in faces]
+    return "\n".join(out) + "\n"
+
+
+def _camera_mesh_visual(name: str, color: str) -> str:
+    """A perception-only visual: the camera's mesh models/panda/meshes/<name>.obj."""
+    return (
+        f'    <visual name="{name}">\n'
+        f'      <geometry><mesh filename="package://mulsa_drake_models/panda/meshes/{name}.obj"/></geometry>\n'
+        f'      <material name="{name}_mat"><color rgba="{color}"/></material>\n'
+        f"{_NO_ILLUSTRATION}    </visual>\n"
+    )
 
 
 def _housing_visual(name: str, r: float, length: float, color: str = _DARK, z: float = 0.0) -> str:
@@ -122,7 +198,8 @@ def _joint_origin(a: float, d: float, alpha: float) -> tuple[np.ndarray, tuple]:
     return xyz, (alpha, 0.0, 0.0)
 
 
-def panda_arm_urdf() -> str:
+def _arm_capsules() -> dict[int, tuple[tuple, tuple, float]]:
+    """Per link i (0 = base): the visual capsule's segment (link frame) and radius."""
     mdh = g.PANDA_MDH
     # Segment (in link i) from its origin to the next joint's origin.
     nxt = []
@@ -144,6 +221,20 @@ def panda_arm_urdf() -> str:
         7: ((0, 0, 0), (0, 0, 0.075)),
     }
     radii = {1: 0.06, 2: 0.06, 3: 0.055, 4: 0.055, 5: 0.05, 6: 0.045, 7: 0.04}
+    caps = {0: ((-0.03, 0, 0.05), (0, 0, 0.14), 0.07)}
+    caps.update({i: (*segs[i], radii[i]) for i in range(1, 8)})
+    return caps
+
+
+def arm_camera_meshes() -> dict[str, str]:
+    """models/ path -> OBJ text of the camera's capsule for each arm link."""
+    return {f"panda/meshes/link{i}_camera.obj": _capsule_obj(p0, p1, r, f"the camera's panda_link{i}")
+            for i, (p0, p1, r) in _arm_capsules().items()}
+
+
+def panda_arm_urdf() -> str:
+    mdh = g.PANDA_MDH
+    capsules = _arm_capsules()
     out = ['<?xml version="1.0"?>\n',
            "<!-- Generated by mulsa_drake.modelgen from the published Panda MDH table. -->\n",
            '<robot name="panda" xmlns:drake="http://drake.mit.edu">\n']
@@ -151,7 +242,9 @@ def panda_arm_urdf() -> str:
     com, I = _cylinder_inertia(g.PANDA_BASE_MASS, 0.08, (0, 0, 0), (0, 0, 0.14))
     out.append('  <link name="panda_link0">\n')
     out.append(_inertial(g.PANDA_BASE_MASS, com, I))
-    out.append(_capsule_visual("link0", (-0.03, 0, 0.05), (0, 0, 0.14), 0.07, _WHITE))
+    p0, p1, r = capsules[0]
+    out.append(_capsule_visual("link0", p0, p1, r, _WHITE, perception=False))
+    out.append(_camera_mesh_visual("link0_camera", _WHITE))
     out.append(
         '    <visual name="link0_plate">\n      <origin xyz="0 0 0.005"/>\n'
         '      <geometry><box size="0.24 0.2 0.01"/></geometry>\n'
@@ -160,12 +253,13 @@ def panda_arm_urdf() -> str:
     out.append("  </link>\n")
     for i in range(1, 8):
         m = g.PANDA_LINK_MASSES[i - 1]
-        p0, p1 = segs[i]
+        p0, p1, r = capsules[i]
         com, I = _cylinder_inertia(m, 0.05, p0, p1)
         out.append(f'  <link name="panda_link{i}">\n')
         out.append(_inertial(m, com, I))
-        out.append(_capsule_visual(f"link{i}", p0, p1, radii[i], _WHITE))
-        out.append(_housing_visual(f"link{i}_joint", radii[i] + 0.004, 0.04))
+        out.append(_capsule_visual(f"link{i}", p0, p1, r, _WHITE, perception=False))
+        out.append(_camera_mesh_visual(f"link{i}_camera", _WHITE))
+        out.append(_housing_visual(f"link{i}_joint", r + 0.004, 0.04))
         out.append("  </link>\n")
     for i in range(1, 8):
         a, d, al = mdh[i - 1]
@@ -577,6 +671,7 @@ def generated_files() -> dict[str, str]:
         "package.xml": PACKAGE_XML,
         "panda/panda_arm.urdf": panda_arm_urdf(),
         "panda/panda_hand_gelsight.urdf": panda_hand_urdf(),
+        **arm_camera_meshes(),
         "packing/peg.sdf": peg_sdf(),
         "packing/glass.sdf": glass_sdf(),
         "materials.yaml": materials_yaml(),

@@ -95,3 +95,36 @@ def test_slope_geometry_is_45_degrees():
     R = RotationMatrix.MakeYRotation(box.pitch).matrix()
     top_mid = np.array(box.center) + R @ np.array([0, 0, box.size[2] / 2])
     assert top_mid[2] == pytest.approx(-(g.SLOPE_OFFSET + top_mid[0]))
+
+
+def test_camera_renders_low_poly_arm_and_meshcat_the_primitives():
+    # The camera (perception role) gets one capsule mesh per arm link instead of the
+    # cylinder + two spheres Meshcat shows (VTK's spheres cost ~0.6 ms a frame each).
+    from pydrake.geometry import Mesh, Role, SceneGraph
+
+    plant = MultibodyPlant(0.0)
+    scene_graph = SceneGraph()
+    plant.RegisterAsSourceForSceneGraph(scene_graph)
+    parser = Parser(plant)
+    add_model_packages(parser.package_map())
+    parser.AddModels(url=model_url("panda/panda_arm.urdf"))
+    plant.Finalize()
+    inspector = scene_graph.model_inspector()
+    seen = {r: {inspector.GetName(i).split("::")[-1]: i for i in inspector.GetAllGeometryIds(r)}
+            for r in (Role.kIllustration, Role.kPerception)}
+    for i in range(8):
+        camera = seen[Role.kPerception][f"link{i}_camera"]
+        assert isinstance(inspector.GetShape(camera), Mesh)
+        assert f"link{i}_camera" not in seen[Role.kIllustration]
+        assert {f"link{i}_body", f"link{i}_cap0", f"link{i}_cap1"} <= set(seen[Role.kIllustration])
+    assert not any("_cap" in n or n.endswith("_body") for n in seen[Role.kPerception])
+    # Each mesh is the capsule of the same size: every vertex lies at distance r from the
+    # segment the primitives span.
+    for i, (p0, p1, r) in modelgen._arm_capsules().items():
+        v = np.array([[float(x) for x in line.split()[1:]] for line in
+                      (models_dir() / f"panda/meshes/link{i}_camera.obj").read_text().splitlines()
+                      if line.startswith("v ")])
+        a, b = np.asarray(p0, float), np.asarray(p1, float)
+        u = np.clip((v - a) @ (b - a) / ((b - a) @ (b - a)), 0.0, 1.0)
+        dist = np.linalg.norm(v - (a + u[:, None] * (b - a)), axis=1)
+        assert dist == pytest.approx(np.full(len(v), r), abs=2e-6)

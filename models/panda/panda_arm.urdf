@@ -11,16 +11,24 @@
       <origin xyz="-0.015 0 0.095" rpy="0.321750554 -0 1.57079633"/>
       <geometry><cylinder radius="0.07" length="0.0948683298"/></geometry>
       <material name="link0_mat"><color rgba="0.93 0.93 0.93 1"/></material>
+      <drake:perception_properties enabled="false"/>
     </visual>
     <visual name="link0_cap0">
       <origin xyz="-0.03 0 0.05"/>
       <geometry><sphere radius="0.07"/></geometry>
       <material name="link0_cap_mat"><color rgba="0.93 0.93 0.93 1"/></material>
+      <drake:perception_properties enabled="false"/>
     </visual>
     <visual name="link0_cap1">
       <origin xyz="0 0 0.14"/>
       <geometry><sphere radius="0.07"/></geometry>
       <material name="link0_cap_mat"><color rgba="0.93 0.93 0.93 1"/></material>
+      <drake:perception_properties enabled="false"/>
+    </visual>
+    <visual name="link0_camera">
+      <geometry><mesh filename="package://mulsa_drake_models/panda/meshes/link0_camera.obj"/></geometry>
+      <material name="link0_camera_mat"><color rgba="0.93 0.93 0.93 1"/></material>
+      <drake:illustration_properties enabled="false"/>
     </visual>
     <visual name="link0_plate">
       <origin xyz="0 0 0.005"/>
@@ -38,16 +46,24 @@
       <origin xyz="0 0 -0.095" rpy="0 -0 0"/>
       <geometry><cylinder radius="0.06" length="0.19"/></geometry>
       <material name="link1_mat"><color rgba="0.93 0.93 0.93 1"/></material>
+      <drake:perception_properties enabled="false"/>
     </visual>
     <visual name="link1_cap0">
       <origin xyz="0 0 -0.19"/>
       <geometry><sphere radius="0.06"/></geometry>
       <material name="link1_cap_mat"><color rgba="0.93 0.93 0.93 1"/></material>
+      <drake:perception_properties enabled="false"/>
     </visual>
     <visual name="link1_cap1">
       <origin xyz="0 0 0"/>
       <geometry><sphere radius="0.06"/></geometry>
       <material name="link1_cap_mat"><color rgba="0.93 0.93 0.93 1"/></material>
+      <drake:perception_properties enabled="false"/>
+    </visual>
+    <visual name="link1_camera">
+      <geometry><mesh filename="package://mulsa_drake_models/panda/meshes/link1_camera.obj"/></geometry>
+      <material name="link1_camera_mat"><color rgba="0.93 0.93 0.93 1"/></material>
+      <drake:illustration_properties enabled="false"/>
     </visual>
     <visual name="link1_joint">
       <origin xyz="0 0 0"/>
@@ -65,16 +81,24 @@
       <origin xyz="0 -0.095 0" rpy="1.57079633 0 0"/>
       <geometry><cylinder radius="0.06" length="0.19"/></geometry>
       <material name="link2_mat"><color rgba="0.93 0.93 0.93 1"/></material>
+      <drake:perception_properties enabled="false"/>
     </visual>
     <visual name="link2_cap0">
       <origin xyz="0 0 0"/>
       <geometry><sphere radius="0.06"/></geometry>
       <material name="link2_cap_mat"><color rgba="0.93 0.93 0.93 1"/></material>
+      <drake:perception_properties enabled="false"/>
     </visual>
     <visual name="link2_cap1">
       <origin xyz="0 -0.19 0"/>
       <geometry><sphere radius="0.06"/></geometry>
       <material name="link2_cap_mat"><color rgba="0.93 0.93 0.93 1"/></material>
+      <drake:perception_properties enabled="false"/>
+    </visual>
+    <visual name="link2_camera">
+      <geometry><mesh filename="package://mulsa_drake_models/panda/meshes/link2_camera.obj"/></geometry>
+      <material name="link2_camera_mat"><color rgba="0.93 0.93 0.93 1"/></material>
+      <drake:illustration_properties enabled="false"/>
     </visual>
     <visual name="link2_joint">
       <origin xyz="0 0 0"/>
@@ -92,16 +116,24 @@
       <origin xyz="0.04125 0 -0.06" rpy="0.602287346 0 1.57079633"/>
       <geometry><cylinder radius="0.055" length="0.145623659"/></geometry>
       <material name="link3_mat"><color rgba="0.93 0.93 0.93 1"/></material>
+      <drake:perception_properties enabled="false"/>
     </visual>
     <visual name="link3_cap0">
       <origin xyz="0 0 -0.12"/>
       <geometry><sphere radius="0.055"/></geometry>
       <material name="link3_cap_mat"><color rgba="0.93 0.93 0.93 1"/></material>
+      <drake:perception_properties enabled="false"/>
     </visual>
     <visual name="link3_cap1">
       <origin xyz="0.0825 -0 0"/>
       <geometry><sphere radius="0.055"/></geometry>
       <material name="link3_cap_mat"><color rgba="0.93 0.93 0.93 1"/></material>
+      <drake:perception_properties enabled="false"/>
+    </visual>
+    <visual name="link3_camera">
+      <geometry><mesh filename="package://mulsa_drake_models/panda/meshes/link3_camera.obj"/></geometry>
+      <material name="link3_camera_mat"><color rgba="0.93 0.93 0.93 1"/></material>
+      <drake:illustration_properties enabled="false"/>
     </visual>
     <visual name="link3_joint">
       <origin xyz="0 0 0"/>
@@ -119,16 +151,24 @@
       <origin xyz="-0.04125 0.06 0" rpy="1.57079633 -0 -2.53930531"/>
       <geometry><cylinder radius="0.055" length="0.145623659"/></geometry>
       <material name="link4_mat"><color rgba="0.93 0.93 0.93 1"/></material>
+      <drake:perception_properties enabled="false"/>
     </visual>
     <visual name="link4_cap0">
       <origin xyz="0 0 0"/>
       <geometry><sphere radius="0.055"/></geometry>
       <material name="link4_cap_mat"><color rgba="0.93 0.93 0.93 1"/></material>
+      <drake:perception_properties enabled="false"/>
     </visual>
     <visual name="link4_cap1">
       <origin xyz="-0.0825 0.12 0"/>
       <geometry><sphere radius="0.055"/></geometry>
       <material name="link4_cap_mat"><color rgba="0.93 0.93 0.93 1"/></material>
+      <drake:perception_properties enabled="false"/>
+    </visual>
+    <visual name="link4_camera">
+      <geometry><mesh filename="package://mulsa_drake_models/panda/meshes/link4_camera.obj"/></geometry>
+      <material name="link4_camera_mat"><color rgba="0.93 0.93 0.93 1"/></material>
+      <drake:illustration_properties enabled="false"/>
     </visual>
     <visual name="link4_joint">
       <origin xyz="0 0 0"/>
@@ -146,16 +186,24 @@
       <origin xyz="0 0 -0.13" rpy="0 -0 0"/>
       <geometry><cylinder radius="0.05" length="0.26"/></geometry>
       <material name="link5_mat"><color rgba="0.93 0.93 0.93 1"/></material>
+      <drake:perception_properties enabled="false"/>
     </visual>
     <visual name="link5_cap0">
       <origin xyz="0 0 -0.26"/>
       <geometry><sphere radius="0.05"/></geometry>
       <material name="link5_cap_mat"><color rgba="0.93 0.93 0.93 1"/></material>
+      <drake:perception_properties enabled="false"/>
     </visual>
     <visual name="link5_cap1">
       <origin xyz="0 0 0"/>
       <geometry><sphere radius="0.05"/></geometry>
       <material name="link5_cap_mat"><color rgba="0.93 0.93 0.93 1"/></material>
+      <drake:perception_properties enabled="false"/>
+    </visual>
+    <visual name="link5_camera">
+      <geometry><mesh filename="package://mulsa_drake_models/panda/meshes/link5_camera.obj"/></geometry>
+      <material name="link5_camera_mat"><color rgba="0.93 0.93 0.93 1"/></material>
+      <drake:illustration_properties enabled="false"/>
     </visual>
     <visual name="link5_joint">
       <origin xyz="0 0 0"/>
@@ -173,16 +221,24 @@
       <origin xyz="0.044 0 0" rpy="1.57079633 0 1.57079633"/>
       <geometry><cylinder radius="0.045" length="0.088"/></geometry>
       <material name="link6_mat"><color rgba="0.93 0.93 0.93 1"/></material>
+      <drake:perception_properties enabled="false"/>
     </visual>
     <visual name="link6_cap0">
       <origin xyz="0 0 0"/>
       <geometry><sphere radius="0.045"/></geometry>
       <material name="link6_cap_mat"><color rgba="0.93 0.93 0.93 1"/></material>
+      <drake:perception_properties enabled="false"/>
     </visual>
     <visual name="link6_cap1">
       <origin xyz="0.088 -0 0"/>
       <geometry><sphere radius="0.045"/></geometry>
       <material name="link6_cap_mat"><color rgba="0.93 0.93 0.93 1"/></material>
+      <drake:perception_properties enabled="false"/>
+    </visual>
+    <visual name="link6_camera">
+      <geometry><mesh filename="package://mulsa_drake_models/panda/meshes/link6_camera.obj"/></geometry>
+      <material name="link6_camera_mat"><color rgba="0.93 0.93 0.93 1"/></material>
+      <drake:illustration_properties enabled="false"/>
     </visual>
     <visual name="link6_joint">
       <origin xyz="0 0 0"/>
@@ -200,16 +256,24 @@
       <origin xyz="0 0 0.0375" rpy="0 -0 0"/>
       <geometry><cylinder radius="0.04" length="0.075"/></geometry>
       <material name="link7_mat"><color rgba="0.93 0.93 0.93 1"/></material>
+      <drake:perception_properties enabled="false"/>
     </visual>
     <visual name="link7_cap0">
       <origin xyz="0 0 0"/>
       <geometry><sphere radius="0.04"/></geometry>
       <material name="link7_cap_mat"><color rgba="0.93 0.93 0.93 1"/></material>
+      <drake:perception_properties enabled="false"/>
     </visual>
     <visual name="link7_cap1">
       <origin xyz="0 0 0.075"/>
       <geometry><sphere radius="0.04"/></geometry>
       <material name="link7_cap_mat"><color rgba="0.93 0.93 0.93 1"/></material>
+      <drake:perception_properties enabled="false"/>
+    </visual>
+    <visual name="link7_camera">
+      <geometry><mesh filename="package://mulsa_drake_models/panda/meshes/link7_camera.obj"/></geometry>
+      <material name="link7_camera_mat"><color rgba="0.93 0.93 0.93 1"/></material>
+      <drake:illustration_properties enabled="false"/>
     </visual>
     <visual name="link7_joint">
       <origin xyz="0 0 0"/>
