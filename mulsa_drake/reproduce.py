@@ -115,11 +115,11 @@ PRESETS: dict[str, ReproducePreset] = {
     "quick": ReproducePreset(
         name="quick",
         description=("reduced settings for a 2-core CPU: small 4-layer conv encoders instead of "
-                     "ResNet-18, frames 70 x 52 cropped to 64 x 48, D = 64, MLP (256, 256), 6 epochs, "
+                     "ResNet-18, frames 70 x 52 cropped to 64 x 48, D = 64, MLP (256, 256), 5 epochs, "
                      "2 closed-loop trials per condition, no Table 2"),
         real_objects=False, packing_trials_per_base=2, pouring_trials_per_mass=2, train_quick=True,
-        train=dict(encoder="small_cnn", epochs=6, lr=1e-3, early_stopping_patience=None,
-                   class_weighting=True, num_threads=2, coord_conv=True),
+        train=dict(encoder="small_cnn", epochs=5, lr=1e-3, early_stopping_patience=None, val_fraction=0.1,
+                   num_threads=2, coord_conv=True),
         packing_time_limit=30.0, pouring_time_limit=40.0, videos=1, replays=1),
     "cpu": ReproducePreset(
         name="cpu",
@@ -128,7 +128,7 @@ PRESETS: dict[str, ReproducePreset] = {
                      "per condition, Table 2"),
         train_quick=False,
         train=dict(encoder="small_cnn", feature_dim=128, mlp_hidden=(512, 512), lstm_hidden=128,
-                   epochs=20, lr=5e-4, early_stopping_patience=6, class_weighting=True, coord_conv=True),
+                   epochs=20, lr=5e-4, early_stopping_patience=6, val_fraction=0.1, coord_conv=True),
         videos=2, replays=2),
     "paper": ReproducePreset(
         name="paper",
@@ -294,6 +294,48 @@ def train_stage(task: str, method: str, data: Path, out: Path, preset: Reproduce
             "wall_s": round(wall, 1), "run": str(run)}
 
 
+_WORKER_EPISODES: dict = {}
+
+
+def _train_worker(task: str, method: str, data: str, out: str, preset: ReproducePreset) -> dict:
+    import logging
+
+    logging.getLogger("drake").setLevel(logging.WARNING)
+    one_thread = dataclasses.replace(preset, train={**preset.train, "num_threads": 1})
+    return train_stage(task, method, Path(data), Path(out), one_thread, False, lambda m: None, _WORKER_EPISODES)
+
+
+def train_all(task: str, methods: list[str], data: Path, out: Path, preset: ReproducePreset, workers, progress,
+              log) -> dict:
+    """Trains every method; with ``workers`` > 1 several at once in spawned processes of one
+    torch thread each (small models use a core better that way than with more threads)."""
+    import os
+
+    workers = min(workers or os.cpu_count() or 1, len(methods))
+    if workers <= 1:
+        cache: dict = {}
+        return {m: train_stage(task, m, data, out, preset, progress, log, cache) for m in methods}
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    from tqdm import tqdm
+
+    done = {}
+    bar = tqdm(total=len(methods), desc=f"training ({task})", unit="run", disable=not progress, dynamic_ncols=True)
+    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+        futs = {pool.submit(_train_worker, task, m, str(data), str(out), preset): m for m in methods}
+        for f in as_completed(futs):
+            m = futs[f]
+            done[m] = f.result()
+            r = done[m]
+            log(f"[{task}] {LABELS[m]}: " + ("trained earlier" if r["wall_s"] is None else
+                f"trained {r['epochs']} epochs in {r['wall_s']:.0f} s") +
+                f", best accuracy {r['best_metric']:.3f} (epoch {r['best_epoch']})")
+            bar.update(1)
+    bar.close()
+    return {m: done[m] for m in methods}
+
+
 def evaluate_stage(task: str, method: str, out: Path, preset: ReproducePreset, base: Scenario | None, workers,
                    progress, log) -> MethodResult:
     from mulsa_drake.evaluation import evaluate
@@ -342,15 +384,13 @@ def reproduce(task: str | list[str] = "all", preset: str | ReproducePreset = "qu
         groups.append(t)
         if t == "packing" and pr.real_objects:
             groups.append("real_objects")
-    cache: dict = {}
     for grp in groups:
         t0 = time.perf_counter()
         data = collect_stage(grp, outp, pr, base, workers, progress, log)
         report.stage_times[f"{grp}.collect"] = round(time.perf_counter() - t0, 1)
         t0 = time.perf_counter()
         rows = methods_for("pouring" if grp == "pouring" else grp, methods)
-        trained = {m: train_stage(grp, m, data, outp, pr, progress, log, cache) for m in rows}
-        cache.clear()
+        trained = train_all(grp, rows, data, outp, pr, workers, progress, log)
         report.stage_times[f"{grp}.train"] = round(time.perf_counter() - t0, 1)
         t0 = time.perf_counter()
         for m in rows:
