@@ -6,6 +6,9 @@ Prints two tables. (1) Real-time factor (simulated s per wall-clock s, and per C
 this process, since the machine may be shared) of one scripted-expert episode (100 g,
 seed 0): physics + control only, then with all sensors (camera 320x240 at 10 Hz, both
 GelSight pads at 30 Hz, the microphone at 44.1 kHz with the bead sound). Target >= 2.
+Unless --no-before, the same two rows first as before the diff-IK velocity hold (the QP
+re-solved at every plant step; station.build_station(hold_ik_velocity=False)), side by
+side in the same run.
 (2) The expert's |poured - 40 g| over N test trials (fixed cup shifted) per initial mass:
 mean +- std, max, spill, success rate. Target mean <= 1.5 g (the paper's MulSA: 1.41 g).
 The expert does not use the camera, so (2) runs without it.
@@ -42,23 +45,33 @@ def _scenario(m0: float, *, sensors: bool, camera: bool, test_trial: bool = True
     return sc.validate()
 
 
-def _loop(sc: Scenario) -> EpisodeLoop:
-    st = build_station(sc)
+def _loop(sc: Scenario, hold_ik_velocity: bool = True) -> EpisodeLoop:
+    st = build_station(sc, hold_ik_velocity=hold_ik_velocity)
     return EpisodeLoop(st, expert_for(st), task_for(sc))
 
 
-def realtime_table(seed: int, time_steps) -> list[tuple]:
+SENSORS = "all sensors (camera 10 Hz, tactile 30 Hz, audio 44.1 kHz)"
+
+
+def realtime_table(seed: int, time_steps, before: bool = True) -> list[tuple]:
+    """Rows (label, sim s, wall s, RTF wall, RTF CPU, error g). ``before``: first the station
+    as it was before the diff-IK velocity hold (the QP re-solved at every plant step), side
+    by side with the current one in this run."""
+    configs = []
+    if before:
+        configs += [("before: physics + control only (diff-IK QP at every plant step)", False, None, False),
+                    (f"before: {SENSORS}", True, None, False)]
+    configs += [("physics + control only", False, None, True), (SENSORS, True, None, True)]
+    configs += [(f"all sensors, plant time_step {dt * 1e3:g} ms", True, dt, True) for dt in time_steps]
     rows = []
-    configs = [("physics + control only", False, False, None), ("all sensors (camera 10 Hz, tactile 30 Hz, "
-               "audio 44.1 kHz)", True, True, None)]
-    configs += [(f"all sensors, plant time_step {dt * 1e3:g} ms", True, True, dt) for dt in time_steps]
-    for label, sensors, camera, dt in configs:
-        loop = _loop(_scenario(100.0, sensors=sensors, camera=camera, test_trial=False, time_step=dt))
+    for label, sensors, dt, hold in configs:
+        sc = _scenario(100.0, sensors=sensors, camera=sensors, test_trial=False, time_step=dt)
+        loop = _loop(sc, hold)
         c0, t0 = time.process_time(), time.perf_counter()
         out = loop.run(seed)
         wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         rows.append((label, out.sim_time, wall, out.sim_time / wall, out.sim_time / cpu, out.info["error_g"]))
-        print(f"  {label}: {out.sim_time:.1f} s in {wall:.1f} s", flush=True)
+        print(f"  {label}: {out.sim_time:.1f} s in {wall:.1f} s ({cpu:.1f} s CPU)", flush=True)
     return rows
 
 
@@ -104,15 +117,17 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=20, help="test trials per initial mass (default 20)")
     ap.add_argument("--workers", type=int, default=1, help="processes for the error table (default 1)")
-    ap.add_argument("--time-steps", type=float, nargs="*", default=[0.004],
-                    help="extra plant time steps (s) for the real-time table (default 0.004)")
+    ap.add_argument("--time-steps", type=float, nargs="*", default=[],
+                    help="extra plant time steps (s) for the all-sensor row of the real-time table")
+    ap.add_argument("--no-before", action="store_true",
+                    help="leave out the 'before' rows (diff-IK QP at every plant step)")
     ap.add_argument("--rtf-only", action="store_true")
     ap.add_argument("--error-only", action="store_true")
     args = ap.parse_args()
     load = os.getloadavg()[0]
     if not args.error_only:
         print(f"\nReal-time factor, one expert episode (100 g, seed 0, one core; load average {load:.1f})")
-        rows = realtime_table(0, args.time_steps)
+        rows = realtime_table(0, args.time_steps, before=not args.no_before)
         print("| configuration | sim s | wall s | real-time factor (wall) | real-time factor (CPU) | error g |")
         print("| --- | --- | --- | --- | --- | --- |")
         for label, sim, wall, rtf, rtf_cpu, err in rows:

@@ -71,7 +71,7 @@ from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlantConfig
 from pydrake.multibody.tree import PdControllerGains
 from pydrake.systems.framework import DiagramBuilder, LeafSystem
-from pydrake.systems.primitives import Adder, ConstantVectorSource, Demultiplexer, Multiplexer
+from pydrake.systems.primitives import Adder, ConstantVectorSource, Demultiplexer, Multiplexer, ZeroOrderHold
 
 from mulsa_drake import geometry as g
 from mulsa_drake.config import Scenario
@@ -185,8 +185,12 @@ def _task_module(task: str):
     raise ValueError(f"task {task!r} has no scene yet; allowed: packing, pouring")
 
 
-def build_station(scenario: Scenario, *, meshcat: Meshcat | None = None) -> Station:
-    """Builds the station diagram for ``scenario`` (see the module docstring for ports)."""
+def build_station(scenario: Scenario, *, meshcat: Meshcat | None = None,
+                  hold_ik_velocity: bool = True) -> Station:
+    """Builds the station diagram for ``scenario`` (see the module docstring for ports).
+
+    ``hold_ik_velocity=False`` feeds the joint PD diff IK's live commanded velocity (the
+    diff-IK QP re-solved at every plant step, as before the hold; for benchmarks)."""
     scenario.validate()
     task = _task_module(scenario.task)
     builder = DiagramBuilder()
@@ -225,7 +229,16 @@ def build_station(scenario: Scenario, *, meshcat: Meshcat | None = None) -> Stat
     builder.Connect(plant.get_state_output_port(arm), diff_ik.GetInputPort("estimated_state"))
     mux = builder.AddNamedSystem("desired_state_mux", Multiplexer([7, 7]))
     builder.Connect(diff_ik.GetOutputPort("commanded_position"), mux.get_input_port(0))
-    builder.Connect(diff_ik.GetOutputPort("commanded_velocity"), mux.get_input_port(1))
+    # The joint PD's velocity target: diff IK's commanded velocity, held between its
+    # updates. Read live, it is direct feedthrough of the goal pose, which the command
+    # interpolates in time, so every plant step would re-solve the diff-IK QP and
+    # re-evaluate the goal in Python (at 2 ms: 700 QPs per simulated second, not 200).
+    ik_velocity = diff_ik.GetOutputPort("commanded_velocity")
+    if hold_ik_velocity:
+        ik_hold = builder.AddNamedSystem("ik_velocity_hold", ZeroOrderHold(1.0 / scenario.robot.diff_ik_rate_hz, 7))
+        builder.Connect(ik_velocity, ik_hold.get_input_port())
+        ik_velocity = ik_hold.get_output_port()
+    builder.Connect(ik_velocity, mux.get_input_port(1))
     builder.Connect(mux.get_output_port(), plant.get_desired_state_input_port(arm))
     gravity = builder.AddSystem(make_gravity_compensation(control_model))
     builder.Connect(plant.get_state_output_port(arm), gravity.get_input_port_estimated_state())
