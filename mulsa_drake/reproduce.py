@@ -120,7 +120,7 @@ PRESETS: dict[str, ReproducePreset] = {
         real_objects=False, packing_trials_per_base=2, pouring_trials_per_mass=2, train_quick=True,
         train=dict(encoder="small_cnn", epochs=5, lr=1e-3, early_stopping_patience=None, val_fraction=0.1,
                    num_threads=2, coord_conv=True),
-        packing_time_limit=30.0, pouring_time_limit=40.0, videos=1, replays=1),
+        packing_time_limit=30.0, videos=1, replays=1),
     "cpu": ReproducePreset(
         name="cpu",
         description=("a fuller CPU run (a few hours on 2 cores): small conv encoders on the paper's "
