@@ -584,7 +584,6 @@ def _bar_figure(results: list[MethodResult], task: str, path: Path) -> Path | No
 
 def write_report(out: Path, preset: ReproducePreset, report: ReproduceReport) -> Path:
     import shutil
-
     from importlib.metadata import version
 
     figs = out / "figures"

@@ -8,8 +8,7 @@ import sys
 import pytest
 
 from mulsa_drake.learning.testing import TINY_MODEL, TINY_WINDOW
-from mulsa_drake.reproduce import (PRESETS, MethodResult, ReproduceError, check_findings, format_tables,
-                                   reproduce)
+from mulsa_drake.reproduce import PRESETS, MethodResult, ReproduceError, check_findings, format_tables, reproduce
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
 from test_data import small_scenario  # noqa: E402
