@@ -216,9 +216,10 @@ def _scenario(task: str, base: Scenario | None) -> Scenario:
 
 
 def _eval_scenario(task: str, base: Scenario | None, preset: ReproducePreset) -> Scenario:
+    """Evaluation scenario: the preset's time limits (pouring test trials, with the fixed
+    cup shifted, are set by :func:`mulsa_drake.evaluation.scenario_for`)."""
     sc = _scenario(task, base)
     if sc.task == "pouring":
-        sc.pouring.test_trial = True  # the paper: fixed cup slightly shifted in test trials
         if preset.pouring_time_limit is not None:
             sc.pouring.time_limit = preset.pouring_time_limit
     elif preset.packing_time_limit is not None:
