@@ -34,6 +34,7 @@ bases:
     wall_back: pla
     wall_left: pla
     bump_back: pla
+    corner_block: pla
   left_flat:  # models/packing/base_left_flat.sdf, body packing_base
     floor: pla
     side_front: pla
@@ -43,6 +44,7 @@ bases:
     wall_back: pla
     wall_left: pla
     bump_left: pla
+    corner_block: pla
   real_objects:  # models/packing/base_real_objects.sdf, body packing_base
     box_floor: wood
     box_front: wood

@@ -76,6 +76,7 @@ BASE_POSITION_W = (0.50, 0.0)  # (x, y) of B in W
 BUMP_DEPTH = 0.025  # flat bumps: top face this far below the rim
 INSERTION_DEPTH = 0.055  # success: peg tip at least this far below the rim
 RESPONSE_SHIFT = 0.025  # lateral shift that clears a bump
+CORNER_BLOCK_FROM = -0.020  # flat bases: a block fills x, y < this (front-right corner)
 # 45 deg slope: z = -(SLOPE_OFFSET + x) in B (for x between its ends)
 SLOPE_OFFSET = 0.035
 SLOPE_X_HIGH = -0.015  # slope starts here (flat top for x below)
@@ -141,10 +142,15 @@ def bump_boxes(base: str) -> list[Box]:
     h, d = POCKET_HALF, POCKET_DEPTH
     bump_color = (0.80, 0.80, 0.76, 1.0)
     sponge_color = (0.93, 0.82, 0.35, 1.0)
+    # The flat bases' front-right corner is taken by a block as high as the shelf
+    # (dense packing: the pocket is crowded), so the way off a shelf is along one
+    # axis only: a diagonal move that would clear either shelf lands on the block.
+    c = CORNER_BLOCK_FROM
+    corner = _span_box("corner_block", -h, c, -h, c, -d, -BUMP_DEPTH, color=bump_color)
     if base == "back_flat":
-        return [_span_box("bump_back", 0.0, h, -h, h, -d, -BUMP_DEPTH, color=bump_color)]
+        return [_span_box("bump_back", 0.0, h, -h, h, -d, -BUMP_DEPTH, color=bump_color), corner]
     if base == "left_flat":
-        return [_span_box("bump_left", -h, h, 0.0, h, -d, -BUMP_DEPTH, color=bump_color)]
+        return [_span_box("bump_left", -h, h, 0.0, h, -d, -BUMP_DEPTH, color=bump_color), corner]
     top_flat = -(SLOPE_OFFSET + SLOPE_X_HIGH)  # -0.020
     if base == "hard_slanted":
         return [

@@ -4,6 +4,7 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from mulsa_drake.station import build_station
@@ -54,6 +55,45 @@ def test_responses_exclude_each_other_on_the_slanted_pair(packing_scenario_facto
     avoid_on_soft = _loop(packing_scenario_factory("soft_slanted"),
                           lambda st: packing.ScriptedPackingPolicy(st.scene, response="avoid_back")).run(101)
     assert not push_on_hard.success and not avoid_on_soft.success
+
+
+@pytest.mark.parametrize("base", ["back_flat", "left_flat"])
+def test_diagonal_escape_fails_on_both_flat_bases(base, packing_scenario_factory):
+    """Without knowing which flat bump it is on, a diagonal slide (-x, -y) would clear
+    either shelf; the corner block makes it fail, so only touch's answer works."""
+    loop = _loop(packing_scenario_factory(base),
+                 lambda st: packing.ScriptedPackingPolicy(st.scene, response="avoid_front_right"))
+    outcome = loop.run(SEEDS[2])
+    assert not outcome.success, outcome
+    assert outcome.info["depth"] < 0.03  # it never got past the shelf's level (25 mm)
+
+
+@pytest.mark.parametrize("base", ["hard_slanted", "back_flat"])
+def test_expert_feels_its_way_with_contact_in_every_observation(base, packing_scenario_factory):
+    """The avoid response slides along the bump under a light, regulated load, so the
+    contact shows in every 0.5 s observation of the manoeuvre (touch and sound carry
+    it), and it ends when the object slides off the bump's edge."""
+    loop = _loop(packing_scenario_factory(base), packing.make_expert)
+    loads, phases = [], []
+
+    def on_tick(ctx):
+        port = loop.station.diagram.GetOutputPort("object.force_W")
+        loads.append(float(np.linalg.norm(port.Eval(loop.station.diagram.GetMyContextFromRoot(ctx)))))
+        mem = loop.policy.GetMyContextFromRoot(ctx).get_abstract_state(0).get_value()
+        phases.append(mem["phase"])
+
+    outcome = loop.run(SEEDS[3], on_tick=on_tick)
+    assert outcome.success, outcome
+    loads, phases = np.array(loads), np.array(phases)
+    slide = np.flatnonzero(phases == packing.SLIDE)
+    assert len(slide) >= 10, "the expert never slid along the bump"
+    during = loads[slide[0]:slide[-1] - 2]  # up to the release ticks
+    assert during.max() < 8.0, "the slide pressed far harder than its regulated band"
+    in_contact = during > 0.3
+    assert in_contact.mean() > 0.9, f"contact lost during the slide: {np.round(during, 2)}"
+    gaps = np.diff(np.flatnonzero(np.r_[True, in_contact, True])) - 1
+    assert gaps.max() < 5, "a contact-free gap of 0.5 s or more inside the manoeuvre"
+    assert loads[slide[-1] + 1:].max() < 0.5  # off the bump's edge: free insertion
 
 
 @pytest.mark.parametrize("base, should_pass", [

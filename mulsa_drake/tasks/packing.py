@@ -5,13 +5,15 @@ object). The pocket is 80 x 80 mm; a bump sits 20-40 mm below the rim and blocks
 the straight way down, each base in its own way (see ``mulsa_drake.geometry``):
 
 * ``hard_slanted``: a rigid 45 deg slope across the centre, a gap behind it (+x).
-  Pushing down jams the peg (excessive force); the response is to back off, move
-  +x along the slope past its end, and insert.
+  Pushing down jams the peg (excessive force); the response is to slide +x down
+  the slope under a light load until the peg drops past its end, and insert.
 * ``soft_slanted``: the same slope made of sponge (compliant, strongly
   dissipative) with a hard step where the hard base has its gap. Pushing down
   squeezes the sponge and inserts; moving +x lands on the hard step.
-* ``back_flat``: a flat shelf over the back half (+x). Response: move -x, insert.
-* ``left_flat``: a flat shelf over the left half (+y). Response: move -y, insert.
+* ``back_flat``: a flat shelf over the back half (+x). Response: slide -x off it, insert.
+* ``left_flat``: a flat shelf over the left half (+y). Response: slide -y off it, insert.
+  Both flat bases have a block in the front-right corner, so the diagonal slide
+  that would clear either shelf fails on both.
 * ``real_objects``: the paper's crowded box (Table 2): a glass must go in among a
   plastic plate and a thin metal board (hard: avoid) and a stuffed toy and a
   towel (soft: may be squeezed).
@@ -240,7 +242,7 @@ def _zero_velocity():
 # --------------------------------------------------------------------------------------
 # Scripted policies: the expert and the single responses it is built from.
 
-RESPONSES = ("push", "avoid_back", "avoid_front", "avoid_right", "by_contact")
+RESPONSES = ("push", "avoid_back", "avoid_front", "avoid_right", "avoid_front_right", "by_contact")
 EXPERT_RESPONSE = {
     "soft_slanted": "push",  # squeeze the sponge
     "hard_slanted": "avoid_back",  # slide +x along the slope past its end
@@ -248,9 +250,12 @@ EXPERT_RESPONSE = {
     "left_flat": "avoid_right",  # the shelf is on the left: move -y
     "real_objects": "by_contact",  # avoid what is hard, squeeze what is soft
 }
-_SHIFT = {"avoid_back": (1, 0), "avoid_front": (-1, 0), "avoid_right": (0, -1)}
+# Slide directions in W (= B) of the avoid responses. ``avoid_front_right`` is the
+# diagonal a policy that cannot tell the two flat bumps apart might take: it would
+# clear either shelf, but the flat bases' corner block stops it.
+_SHIFT = {"avoid_back": (1, 0), "avoid_front": (-1, 0), "avoid_right": (0, -1), "avoid_front_right": (-1, -1)}
 
-ALIGN, DESCEND, BACK_OFF, SHIFT, INSERT = range(5)
+ALIGN, DESCEND, BACK_OFF, SHIFT, INSERT, SLIDE = range(6)
 
 
 class ScriptedPackingPolicy(LeafSystem):
@@ -259,13 +264,23 @@ class ScriptedPackingPolicy(LeafSystem):
     Align the object above the opening's centre (where the base is seen),
     descending meanwhile while well above it; descend until contact is felt (the
     load the grasp carries rises above ``contact_threshold``), then respond:
-    ``push`` keeps descending (squeezes a soft bump); ``avoid_*`` backs off 2 mm and
-    shifts ``shift`` in its direction before inserting; ``by_contact`` (the
-    real-object box) looks at what was touched: a hard object is avoided in the
-    direction that leads away from it, a soft one is squeezed, and this repeats at
-    every new hard contact. ``response=None`` picks the expert's response for the
-    base (the expert knows the base, as the paper's demonstrators did), and
-    ``react=False`` ignores contact entirely (the blind straight-down policy).
+
+    * ``push`` keeps descending (squeezes a soft bump);
+    * ``avoid_*`` feels its way off the bump: it slides the object in the
+      response's direction while keeping a light contact (the vertical action
+      regulates the felt load into ``slide_load`` N: up above it, down below it),
+      so touch and sound carry the contact at every tick of the manoeuvre, and it
+      inserts once the contact has been lost for ``release_ticks`` ticks (the
+      object slid off the bump's edge); a new contact while inserting resumes the
+      slide, at most ``max_slide`` m in all;
+    * ``by_contact`` (the real-object box) looks at what was touched: a hard
+      object is avoided (back off 2 mm, shift ``shift``, insert) in the direction
+      that leads away from it, a soft one is squeezed, and this repeats at every
+      new hard contact.
+
+    ``response=None`` picks the expert's response for the base (the expert knows
+    the base, as the paper's demonstrators did), and ``react=False`` ignores
+    contact entirely (the blind straight-down policy).
 
     DART-style variation (seeded): the alignment target is perturbed by up to
     ``align_noise`` and with probability ``noise_prob`` a tick's x/y action is
@@ -279,7 +294,8 @@ class ScriptedPackingPolicy(LeafSystem):
     def __init__(self, scene: PackingScene, *, response: str | None = None, react: bool = True,
                  rate_hz: float = 10.0, step: float = 5e-4, contact_threshold: float = 2.0,
                  shift: float | None = None, align_noise: float = 0.0008, noise_prob: float = 0.05,
-                 approach_clearance: float = 0.008, scene_graph=None, plant=None):
+                 approach_clearance: float = 0.008, slide_load: tuple[float, float] = (1.0, 5.0),
+                 release_ticks: int = 3, max_slide: float = 0.040, scene_graph=None, plant=None):
         super().__init__()
         if response is None:
             if scene.base_name not in EXPERT_RESPONSE:
@@ -289,11 +305,16 @@ class ScriptedPackingPolicy(LeafSystem):
             raise ValueError(f"unknown response {response!r}; allowed: {', '.join(RESPONSES)}")
         if shift is None:
             shift = g.REAL_RESPONSE_SHIFT if scene.base_name == "real_objects" else g.RESPONSE_SHIFT
+        if not 0.0 <= slide_load[0] < slide_load[1]:
+            raise ValueError(f"slide_load must be (low, high) with 0 <= low < high N, got {slide_load}")
         self.response = response
         self._react = react
         self._step = step
         self._threshold = contact_threshold
         self._shift_ticks = int(round(shift / step))
+        self._slide_load = tuple(float(f) for f in slide_load)
+        self._release_ticks = int(release_ticks)
+        self._max_slide_ticks = int(round(max_slide / step))
         self._align_noise = align_noise
         self._noise_prob = noise_prob
         self._approach_clearance = approach_clearance
@@ -315,7 +336,7 @@ class ScriptedPackingPolicy(LeafSystem):
     def _initial_memory(self, seed: int) -> dict:
         rng = np.random.default_rng([seed, 2])
         return {
-            "phase": ALIGN, "count": 0, "shift_dir": (0, 0), "avoided": (),
+            "phase": ALIGN, "count": 0, "shift_dir": (0, 0), "avoided": (), "slid": 0,
             "target_xy": self._p_target[:2] + rng.uniform(-self._align_noise, self._align_noise, 2),
             "rng": rng.bit_generator.state,
         }
@@ -360,14 +381,27 @@ class ScriptedPackingPolicy(LeafSystem):
             if not a[:2].any():
                 phase = DESCEND
         contact = self._react and load > self._threshold
-        if phase == DESCEND or (phase == INSERT and contact and self.response == "by_contact"):
+        sliding = self.response in _SHIFT
+        resume = phase == INSERT and contact and (
+            self.response == "by_contact" or (sliding and mem["slid"] < self._max_slide_ticks))
+        if phase == DESCEND or resume:
             a[:] = [0, 0, -1]
             if contact:
                 kind, direction = self._contact_response(context, mem)
                 if kind == "push":
                     phase = INSERT
+                elif sliding:
+                    phase, mem["count"], mem["shift_dir"] = SLIDE, 0, tuple(direction)
                 else:
                     phase, mem["count"], mem["shift_dir"] = BACK_OFF, 0, tuple(direction)
+        if phase == SLIDE:
+            lo, hi = self._slide_load
+            a[:2] = mem["shift_dir"]
+            a[2] = 1 if load > hi else (-1 if load < lo else 0)
+            mem["slid"] += 1
+            mem["count"] = mem["count"] + 1 if load < 0.5 * lo else 0
+            if mem["count"] >= self._release_ticks or mem["slid"] >= self._max_slide_ticks:
+                phase = INSERT
         if phase == BACK_OFF:
             a[:] = [0, 0, 1]
             mem["count"] += 1
