@@ -168,6 +168,9 @@ class PouringParams:
     step_x: float = 0.0005  # m
     step_phi_plus: float = 0.004  # rad
     step_phi_minus: float = 0.0012  # rad
+    # What phi rotates about (the axis is W y): "lip", a point on the held cup's pouring
+    # lip, as people pour (the stream's origin stays put while the cup tilts), or "tcp".
+    rotation_pivot: str = "lip"
     # Episode start: the held cup tilted (rad about W y, lip towards +x) and short of the
     # fixed cup along x; uniform in these ranges.
     start_tilt_deg_range: list[float] = field(default_factory=lambda: [37.0, 40.0])
@@ -207,6 +210,8 @@ class PouringParams:
         fixed_cap = g.cup_capacity_g(g.FIXED_CUP_RADIUS, g.FIXED_CUP_HEIGHT)
         if t > fixed_cap:
             raise ConfigError(f"pouring.target_mass_g={t!r} g exceeds the fixed cup's capacity {fixed_cap:.1f} g")
+        if self.rotation_pivot not in ("lip", "tcp"):
+            raise ConfigError(f"pouring.rotation_pivot={self.rotation_pivot!r} is unknown; allowed: lip, tcp")
         for name in ("step_x", "step_phi_plus", "step_phi_minus", "scale_lag", "scale_resolution",
                      "mass_update_rate_hz", "settle_time", "success_tolerance", "time_limit", "slip_limit"):
             _check_positive(f"pouring.{name}", getattr(self, name))

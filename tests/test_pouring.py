@@ -386,6 +386,44 @@ def test_marker_shear_decreases_as_the_held_cup_empties(expert_runs):
     assert means[-1] < 0.9 * means[0]
 
 
+def test_tilting_on_without_stopping_pours_far_too_much_into_the_cup():
+    """What vision alone can do (it cannot see the level): tilt on every tick and never
+    return. The cup tilts about its lip, so the stream stays over the (shifted) fixed cup
+    and nearly everything lands there: far more than 40 g from both initial masses."""
+    from mulsa_drake.policies import ActionSequencePolicy
+
+    poured = {}
+    for m0 in (60.0, 100.0):
+        sc = _scenario(m0)
+        sc.gelsight.enabled = sc.microphone.enabled = False
+        sc.pouring.time_limit = 45.0
+        st = build_station(sc)
+        out = EpisodeLoop(st, ActionSequencePolicy(np.tile([0.0, 1.0], (500, 1))),
+                          pouring.PouringTask(sc)).run(EXPERT_SEEDS[0])
+        assert out.info["fixed_cup_shift"] != 0.0 and out.info["spilled_g"] < 0.5, out.info
+        poured[m0] = out.info["poured_g"]
+    assert poured[60.0] > 50.0 and poured[100.0] > 85.0, poured  # (measured: 50.5 g, 90.5 g)
+
+
+def test_the_cup_tilts_about_its_lip():
+    """phi rotates the TCP about the held cup's pouring lip (fixed in W while tilting)."""
+    from mulsa_drake.control.cartesian import CartesianDisplacementCommand
+
+    sc = _scenario(100.0)
+    space = pouring.action_space(sc)
+    cmd = CartesianDisplacementCommand(space)
+    X_WT0 = pouring.tcp_pose(math.radians(38.0), np.array([0.45, 0.0, 0.35]))
+    p_TL = pouring.lip_in_tcp()
+    for phi in (0.0, 0.3, 0.9):
+        X = cmd.pose_of(X_WT0, np.array([0.0, phi]))
+        assert np.allclose(X @ p_TL, X_WT0 @ p_TL, atol=1e-12)
+    X = cmd.pose_of(X_WT0, np.array([0.01, 0.5]))
+    assert np.allclose(X @ p_TL - X_WT0 @ p_TL, [0.01, 0.0, 0.0], atol=1e-12)
+    sc.pouring.rotation_pivot = "spout"
+    with pytest.raises(ConfigError, match="pouring.rotation_pivot='spout' is unknown; allowed: lip, tcp"):
+        sc.validate()
+
+
 def test_run_pouring_json_contract():
     out = subprocess.run(
         [sys.executable, "-m", "mulsa_drake.cli", "run", "pouring", "--initial-mass", "100", "--seed", "2",

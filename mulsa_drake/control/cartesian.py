@@ -16,7 +16,9 @@ class ActionSpace:
 
     Each action dimension drives one command coordinate of s = (x, y, z, phi):
     translations of the TCP in W (m) and a rotation phi (rad) of the TCP about
-    ``rotation_axis_W`` through the TCP. ``step_plus``/``step_minus`` give the
+    ``rotation_axis_W`` through the pivot P, fixed in the TCP frame at
+    ``rotation_pivot_T`` (p_TP, m; the TCP itself by default; pouring pivots about
+    the held cup's lip, as people pour). ``step_plus``/``step_minus`` give the
     size of a +1 / -1 action per tick in each command coordinate.
     """
 
@@ -24,6 +26,7 @@ class ActionSpace:
     step_plus: list[float] = field(default_factory=lambda: [5e-4, 5e-4, 5e-4])
     step_minus: list[float] = field(default_factory=lambda: [5e-4, 5e-4, 5e-4])
     rotation_axis_W: list[float] = field(default_factory=lambda: [0.0, 1.0, 0.0])
+    rotation_pivot_T: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
     # Workspace box for the accumulated displacement s (per command coordinate).
     lower: list[float] = field(default_factory=lambda: [-0.1, -0.1, -0.2])
     upper: list[float] = field(default_factory=lambda: [0.1, 0.1, 0.1])
@@ -38,6 +41,8 @@ class ActionSpace:
         for attr in ("step_plus", "step_minus", "lower", "upper"):
             if len(getattr(self, attr)) != d:
                 raise ValueError(f"ActionSpace.{attr} needs {d} values, got {len(getattr(self, attr))}")
+        if len(self.rotation_pivot_T) != 3:
+            raise ValueError(f"ActionSpace.rotation_pivot_T needs 3 values (m), got {self.rotation_pivot_T}")
 
     @property
     def dim(self) -> int:
@@ -117,13 +122,17 @@ class CartesianDisplacementCommand(LeafSystem):
     def pose_of(self, X_WT0: RigidTransform, s: np.ndarray) -> RigidTransform:
         """TCP pose for displacement s from X_WT0."""
         p = X_WT0.translation().copy()
-        R = X_WT0.rotation()
+        R0 = X_WT0.rotation()
+        R = R0
         for name, value in zip(self._space.names, s):
             if name == "phi":
                 axis = np.asarray(self._space.rotation_axis_W, float)
                 R = RotationMatrix(_axis_angle(axis / np.linalg.norm(axis), value)) @ R
             else:
                 p["xyz".index(name)] += value
+        # Rotating about the pivot P keeps p_WP (moved only by the translations) fixed.
+        p_TP = np.asarray(self._space.rotation_pivot_T, float)
+        p = p + R0 @ p_TP - R @ p_TP
         return RigidTransform(R, p)
 
     def _calc_pose(self, context, output):

@@ -129,11 +129,19 @@ def add_scene(plant, parser, scenario) -> PouringScene:
     )
 
 
+def lip_in_tcp() -> np.ndarray:
+    """p_TL: the held cup's pouring lip (rim point on its +x side) in the TCP frame."""
+    lip_O = np.array([g.HELD_CUP_RADIUS + g.CUP_WALL, 0.0, g.HELD_CUP_HEIGHT])
+    return X_OT().inverse() @ lip_O
+
+
 def action_space(scenario) -> ActionSpace:
     p = scenario.pouring
+    pivot = lip_in_tcp() if p.rotation_pivot == "lip" else np.zeros(3)
     return ActionSpace(
         names=["x", "phi"], step_plus=[p.step_x, p.step_phi_plus], step_minus=[p.step_x, p.step_phi_minus],
-        rotation_axis_W=[0.0, 1.0, 0.0], lower=[-0.06, -0.6], upper=[0.06, 1.1],
+        rotation_axis_W=[0.0, 1.0, 0.0], rotation_pivot_T=[float(v) for v in pivot],
+        lower=[-0.06, -0.6], upper=[0.06, 1.1],
     )
 
 
