@@ -89,11 +89,15 @@ class CameraParams:
     width: int = 320
     height: int = 240
     fps: float = 10.0  # the paper records at 60 Hz; the policy consumes 10 Hz
-    fov_y_deg: float = 45.0
-    # Camera position and the point it looks at, in W (m). It faces the robot from
-    # behind the base, low enough that the base's back wall hides the pocket.
-    position: list[float] = field(default_factory=lambda: [1.20, 0.28, 0.40])
-    target: list[float] = field(default_factory=lambda: [0.42, 0.0, 0.20])
+    fov_y_deg: float = 30.0
+    # Camera position and the point it looks at, in W (m). It faces the robot across
+    # the workspace from behind and to the left of the base (about 40 deg off its x
+    # axis, so offsets along x and y both move the object across the image), 20 deg
+    # above the rim, low enough that the base's back and left walls hide the pocket,
+    # and framed on the workspace (about 5 mm per pixel at the quick preset's 64 x 48
+    # frames: the whole robot at 45 deg left the peg a pixel or two wide there).
+    position: list[float] = field(default_factory=lambda: [0.85, 0.30, 0.30])
+    target: list[float] = field(default_factory=lambda: [0.50, 0.0, 0.12])
 
     def validate(self) -> None:
         if self.width <= 0 or self.height <= 0:
