@@ -115,10 +115,10 @@ PRESETS: dict[str, ReproducePreset] = {
     "quick": ReproducePreset(
         name="quick",
         description=("reduced settings for a 2-core CPU: small 4-layer conv encoders instead of "
-                     "ResNet-18, frames 70 x 52 cropped to 64 x 48, D = 64, MLP (256, 256), 5 epochs, "
+                     "ResNet-18, frames 70 x 52 cropped to 64 x 48, D = 64, MLP (256, 256), 8 epochs, "
                      "2 closed-loop trials per condition, no Table 2"),
         real_objects=False, packing_trials_per_base=2, pouring_trials_per_mass=2, train_quick=True,
-        train=dict(encoder="small_cnn", epochs=5, lr=1e-3, early_stopping_patience=None, val_fraction=0.1,
+        train=dict(encoder="small_cnn", epochs=8, lr=1e-3, early_stopping_patience=None, val_fraction=0.1,
                    num_threads=2, coord_conv=True),
         packing_time_limit=30.0, videos=1, replays=1),
     "cpu": ReproducePreset(

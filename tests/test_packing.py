@@ -57,6 +57,20 @@ def test_responses_exclude_each_other_on_the_slanted_pair(packing_scenario_facto
     assert not push_on_hard.success and not avoid_on_soft.success
 
 
+def test_each_base_has_its_own_start_poses(packing_scenario_factory):
+    """Demonstrations 0..9 of the four bases start from 40 different poses (the paper's
+    random starts), not from the same 10 per base; and a seed's start is reproducible."""
+    offsets = []
+    for base in OTHER_BASES:
+        st = build_station(packing_scenario_factory(base))
+        task = packing.PackingTask(st.scenario)
+        for seed in range(10):
+            _, info = task.start_pose(st, seed)
+            offsets.append(tuple(np.round(info["start_offset_xy"], 6)))
+        assert task.start_pose(st, 3)[1] == task.start_pose(st, 3)[1]
+    assert len(set(offsets)) == 40
+
+
 @pytest.mark.parametrize("base", ["back_flat", "left_flat"])
 def test_diagonal_escape_fails_on_both_flat_bases(base, packing_scenario_factory):
     """Without knowing which flat bump it is on, a diagonal slide (-x, -y) would clear

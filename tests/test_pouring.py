@@ -386,23 +386,21 @@ def test_marker_shear_decreases_as_the_held_cup_empties(expert_runs):
     assert means[-1] < 0.9 * means[0]
 
 
-def test_tilting_on_without_stopping_pours_far_too_much_into_the_cup():
-    """What vision alone can do (it cannot see the level): tilt on every tick and never
-    return. The cup tilts about its lip, so the stream stays over the (shifted) fixed cup
-    and nearly everything lands there: far more than 40 g from both initial masses."""
-    from mulsa_drake.policies import ActionSequencePolicy
-
+def test_pouring_on_without_stopping_pours_far_too_much_into_the_cup():
+    """What vision alone can do (it sees the cups, not the level): keep the stream over
+    the (shifted) fixed cup and tilt on, never knowing when to stop (the expert aiming at
+    the whole initial mass). The cup tilts about its lip, so nearly everything that
+    leaves it lands in the fixed cup: far more than 40 g from both initial masses."""
     poured = {}
     for m0 in (60.0, 100.0):
         sc = _scenario(m0)
         sc.gelsight.enabled = sc.microphone.enabled = False
-        sc.pouring.time_limit = 45.0
         st = build_station(sc)
-        out = EpisodeLoop(st, ActionSequencePolicy(np.tile([0.0, 1.0], (500, 1))),
+        out = EpisodeLoop(st, pouring.make_expert(st, target_mass=m0),
                           pouring.PouringTask(sc)).run(EXPERT_SEEDS[0])
         assert out.info["fixed_cup_shift"] != 0.0 and out.info["spilled_g"] < 0.5, out.info
         poured[m0] = out.info["poured_g"]
-    assert poured[60.0] > 50.0 and poured[100.0] > 85.0, poured  # (measured: 50.5 g, 90.5 g)
+    assert poured[60.0] > 50.0 and poured[100.0] > 85.0, poured
 
 
 def test_the_cup_tilts_about_its_lip():

@@ -138,6 +138,11 @@ def add_task_systems(builder, plant, scene_graph, scene: PackingScene, scenario,
 # Episodes
 
 
+def base_code(base: str) -> int:
+    """A stable integer per base, mixed into the episode's random streams."""
+    return g.PACKING_BASES.index(base)
+
+
 def pocket_centre_W(scene: PackingScene) -> np.ndarray:
     return scene.X_WB.translation().copy()
 
@@ -157,11 +162,13 @@ class PackingTask:
         return self.params.time_limit
 
     def start_pose(self, station, seed: int) -> tuple[RigidTransform, dict]:
-        """Random TCP start pose above the pocket, from ``seed``."""
+        """Random TCP start pose above the pocket, from ``seed`` and the base (each base
+        has its own starts, so demonstrations 0..9 of the four bases start from 40
+        different poses)."""
         if seed < 0:
             raise ValueError(f"seed must be a non-negative integer, got {seed}")
-        rng = np.random.default_rng([seed, 1])
         scene = station.scene
+        rng = np.random.default_rng([seed, 1, base_code(scene.base_name)])
         r = self.params.start_xy_range
         dxy = rng.uniform(-r, r, size=2)
         h = rng.uniform(*self.params.start_height_range)
@@ -318,6 +325,7 @@ class ScriptedPackingPolicy(LeafSystem):
         self._align_noise = align_noise
         self._noise_prob = noise_prob
         self._approach_clearance = approach_clearance
+        self._base_code = base_code(scene.base_name)
         self._p_target = pocket_centre_W(scene)
         self._p_TTip = scene.X_TO @ np.array([0.0, 0.0, scene.object_half_length])
         self.DeclareAbstractInputPort("panda.tcp_pose_measured", AbstractValue.Make(RigidTransform()))
@@ -334,7 +342,7 @@ class ScriptedPackingPolicy(LeafSystem):
         self.DeclareStateOutputPort("action", self._action)
 
     def _initial_memory(self, seed: int) -> dict:
-        rng = np.random.default_rng([seed, 2])
+        rng = np.random.default_rng([seed, 2, self._base_code])
         return {
             "phase": ALIGN, "count": 0, "shift_dir": (0, 0), "avoided": (), "slid": 0,
             "target_xy": self._p_target[:2] + rng.uniform(-self._align_noise, self._align_noise, 2),

@@ -50,6 +50,12 @@ BEAD_PORTS = ("held_g", "in_flight_g", "landed_g", "spilled_g", "outflow_g_per_s
 STREAM_DRIFT_SPEED = 0.10  # m/s: horizontal speed the expert assumes for the stream
 
 
+def mass_code(initial_mass_g: float) -> int:
+    """A stable integer per initial mass (mg), mixed into the episode's random streams, so
+    the 60 g and 100 g demonstrations of one seed do not share their start and variation."""
+    return int(round(1e3 * initial_mass_g))
+
+
 def X_OT() -> RigidTransform:
     """The TCP in the held cup's frame at the grasp (see the module docstring)."""
     # R_WO(theta) = Ry(theta), R_WT(theta) = Ry(theta + dip - pi/2) R_WT_DOWN.
@@ -305,7 +311,7 @@ class PouringTask:
         if seed < 0:
             raise ValueError(f"seed must be a non-negative integer, got {seed}")
         p = self.params
-        rng = np.random.default_rng([seed, 21])
+        rng = np.random.default_rng([seed, 21, mass_code(p.initial_mass_g)])
         tilt = math.radians(rng.uniform(*p.start_tilt_deg_range))
         offset = float(rng.uniform(*p.start_offset_range))
         shift = 0.0
@@ -445,7 +451,7 @@ class ScriptedPouringPolicy(LeafSystem):
         self.DeclareStateOutputPort("action", self._action)
 
     def _initial_memory(self, seed: int) -> dict:
-        rng = np.random.default_rng([seed, 22])
+        rng = np.random.default_rng([seed, 22, mass_code(self._m0)])
         return {
             "phase": ALIGN, "readings": (), "pending": None, "phi": 0,
             "seen_dx": float(rng.normal(0.0, self._vision_noise)),
