@@ -31,6 +31,7 @@ import functools
 from dataclasses import dataclass
 
 import numpy as np
+import pytest
 from pydrake.math import RigidTransform
 
 from mulsa_drake import geometry as g
@@ -40,6 +41,15 @@ from mulsa_drake.policies import ActionSequencePolicy
 from mulsa_drake.station import build_station
 from mulsa_drake.tasks import packing
 from mulsa_drake.tasks.common import EpisodeLoop, Outcome
+
+
+@pytest.fixture(autouse=True)
+def _same_starts_on_every_base(monkeypatch):
+    """These tests compare bases under identical motions from the same seed, so every base
+    draws its start and the expert's variation from the same random streams (the task keys
+    them by base otherwise, to give each base's demonstrations their own starts)."""
+    monkeypatch.setattr(packing, "base_code", lambda base: 0)
+
 
 FS = 44100
 N = 441
