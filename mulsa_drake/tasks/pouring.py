@@ -56,6 +56,10 @@ def mass_code(initial_mass_g: float) -> int:
     return int(round(1e3 * initial_mass_g))
 
 
+# p_OL: the pouring lip (the rim's outer edge on the cup's +x side) in the held cup's frame O.
+LIP_O = np.array([g.HELD_CUP_RADIUS + g.CUP_WALL, 0.0, g.HELD_CUP_HEIGHT])
+
+
 def X_OT() -> RigidTransform:
     """The TCP in the held cup's frame at the grasp (see the module docstring)."""
     # R_WO(theta) = Ry(theta), R_WT(theta) = Ry(theta + dip - pi/2) R_WT_DOWN.
@@ -72,8 +76,7 @@ def tcp_pose(tilt: float, p_WT: np.ndarray) -> RigidTransform:
 
 def lip_in_tcp_W(tilt: float) -> np.ndarray:
     """Pouring lip relative to the TCP, in W, with the cup at ``tilt``."""
-    lip_O = np.array([g.HELD_CUP_RADIUS + g.CUP_WALL, 0.0, g.HELD_CUP_HEIGHT])
-    return RotationMatrix.MakeYRotation(tilt) @ (lip_O - X_OT().translation())
+    return RotationMatrix.MakeYRotation(tilt) @ (LIP_O - X_OT().translation())
 
 
 @dataclass
@@ -137,8 +140,7 @@ def add_scene(plant, parser, scenario) -> PouringScene:
 
 def lip_in_tcp() -> np.ndarray:
     """p_TL: the held cup's pouring lip (rim point on its +x side) in the TCP frame."""
-    lip_O = np.array([g.HELD_CUP_RADIUS + g.CUP_WALL, 0.0, g.HELD_CUP_HEIGHT])
-    return X_OT().inverse() @ lip_O
+    return X_OT().inverse() @ LIP_O
 
 
 def action_space(scenario) -> ActionSpace:
