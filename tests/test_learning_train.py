@@ -2,9 +2,11 @@
 
 import csv
 import dataclasses
+import math
 
 import pytest
 import torch
+from safetensors import safe_open
 
 from mulsa_drake.learning.checkpoint import load_checkpoint, read_meta
 from mulsa_drake.learning.episode import synthetic_episode
@@ -47,7 +49,9 @@ def test_resume_equals_straight_run(tmp_path, episodes):
 
     with pytest.raises(Killed):
         train(cfg, episodes, tmp_path / "killed", on_epoch_end=kill_after_2)
-    assert read_meta(tmp_path / "killed" / "last")["train_state"]["epoch"] == 2
+    killed_meta = read_meta(tmp_path / "killed" / "last")
+    assert killed_meta["train_state"]["epoch"] == 2
+    assert killed_meta["optimizer"] is not None  # an unfinished run keeps the AdamW moments
     with pytest.raises(ValueError, match="resume=True"):
         train(cfg, episodes, tmp_path / "killed")
     resumed = train(cfg, episodes, tmp_path / "killed", resume=True)
@@ -67,6 +71,18 @@ def test_resume_equals_straight_run(tmp_path, episodes):
     best = load_checkpoint(tmp_path / "straight" / "best")
     assert best.train_state["epoch"] == straight.best_epoch
     assert best.meta["split"]["val"] and best.meta["frontends"]["audio"] in ("shared", "private")
+    # a finished run's last drops the AdamW moments (two per parameter): a third the size
+    n_model = sum(v.numel() for v in straight.model.state_dict().values())
+    with safe_open(str(tmp_path / "straight" / "last.safetensors"), "pt") as f:
+        keys = list(f.keys())
+        assert not [k for k in keys if k.startswith("optim.")]
+        assert sum(math.prod(f.get_slice(k).get_shape()) for k in keys) == n_model
+    assert read_meta(tmp_path / "straight" / "last")["optimizer"] is None
+    # ... and can still be extended: more epochs resume from its weights with fresh moments
+    longer = train(dataclasses.replace(cfg, epochs=5), episodes, tmp_path / "straight",
+                   resume=True)
+    assert [r["epoch"] for r in longer.history] == [1, 2, 3, 4, 5]
+    assert _metrics(longer.history[:4]) == _metrics(straight.history)
     # a changed config or dataset cannot resume
     with pytest.raises(ValueError, match="'lr'"):
         train(dataclasses.replace(cfg, lr=5e-4), episodes,

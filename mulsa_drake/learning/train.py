@@ -3,7 +3,12 @@
 ``train(config, data, out_dir)`` writes into ``out_dir``:
 
 * ``last.safetensors`` / ``last.json``: model + optimizer + training state after every
-  epoch (atomic), what ``resume=True`` continues from;
+  epoch (atomic), what ``resume=True`` continues from. The epoch that finishes the run (the
+  last of ``epochs``, or an early stop) writes it without the AdamW moments, which triple
+  the checkpoint's size (three ResNet-18 encoders: 134 MB of weights, 403 MB with the
+  moments) and would serve only to extend a finished run: such an extension
+  (``resume=True`` with more ``epochs``) loads the weights and starts the moments afresh,
+  as its longer cosine schedule already differs from the finished run's;
 * ``best.safetensors`` / ``best.json``: the model of the epoch with the best validation
   accuracy (train accuracy when there is no validation split);
 * ``metrics.csv`` (one row per epoch) and ``metrics.png`` (loss and accuracy curves).
@@ -390,7 +395,9 @@ def _train(config: TrainConfig, data, out: Path, resume: bool, overwrite: bool,
         ck = load_checkpoint(last, expected_config=mcfg, expected_window=config.window)
         model.load_state_dict(ck.model.state_dict())
         model.to(device)
-        ck.restore_optimizer(opt)
+        if ck.meta.get("optimizer") is not None:
+            ck.restore_optimizer(opt)  # an interrupted run: continue exactly
+        # else a finished run being extended: the AdamW moments start afresh
         state = dict(ck.train_state)
     out.mkdir(parents=True, exist_ok=True)
     patience = config.early_stopping_patience
@@ -446,7 +453,9 @@ def _train(config: TrainConfig, data, out: Path, resume: bool, overwrite: bool,
             state["stopped_early"] = True
         if improved:
             save_checkpoint(out / "best", model, train_state=state, **common)
-        save_checkpoint(last, model, train_state=state, optimizer=opt, **common)
+        finished = state["stopped_early"] or epoch == config.epochs
+        save_checkpoint(last, model, train_state=state, optimizer=None if finished else opt,
+                        **common)
         _write_metrics(out, state["history"])
         if config.progress:
             msg = (f"epoch {epoch}: loss {row['train_loss']:.4f} acc {row['train_acc']:.3f}")
