@@ -37,6 +37,7 @@ import numpy as np
 
 from mulsa_drake.config import Scenario, dump_scenario, load_scenario
 from mulsa_drake.io import write_text_atomic
+from mulsa_drake.parallel import init_worker
 
 EVAL_SEED_OFFSET = 100000
 CONTACT_THRESHOLD_N = 1.0
@@ -188,16 +189,6 @@ def task_metric(task: str, outcome) -> dict:
 _LOOPS: dict = {}
 
 
-def _worker_init() -> None:
-    import logging
-
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    logging.getLogger("drake").setLevel(logging.WARNING)
-    import torch
-
-    torch.set_num_threads(1)
-
-
 def _loop(scenario_yaml: str, checkpoint: str, policy_kw: dict, meshcat: bool):
     key = (scenario_yaml, checkpoint, json.dumps(policy_kw, sort_keys=True), meshcat)
     loop = _LOOPS.get(key)
@@ -305,7 +296,7 @@ def evaluate(checkpoint, base: Scenario, conditions: list[str], trials_per_condi
     bar = tqdm(total=len(jobs), desc="trials", unit="trial", disable=not progress, dynamic_ncols=True)
     results = []
     ctx = mp.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init) as pool:
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=init_worker) as pool:
         pending = {pool.submit(_run_one, yaml_of[c], str(ck), policy_kw, seed, str(outp), v, r): (c, seed)
                    for c, seed, v, r in jobs}
         while pending:

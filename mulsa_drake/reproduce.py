@@ -299,9 +299,6 @@ _WORKER_EPISODES: dict = {}
 
 
 def _train_worker(task: str, method: str, data: str, out: str, preset: ReproducePreset) -> dict:
-    import logging
-
-    logging.getLogger("drake").setLevel(logging.WARNING)
     one_thread = dataclasses.replace(preset, train={**preset.train, "num_threads": 1})
     return train_stage(task, method, Path(data), Path(out), one_thread, False, lambda m: None, _WORKER_EPISODES)
 
@@ -323,7 +320,10 @@ def train_all(task: str, methods: list[str], data: Path, out: Path, preset: Repr
 
     done = {}
     bar = tqdm(total=len(methods), desc=f"training ({task})", unit="run", disable=not progress, dynamic_ncols=True)
-    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+    from mulsa_drake.parallel import init_worker
+
+    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
+                             initializer=init_worker) as pool:
         futs = {pool.submit(_train_worker, task, m, str(data), str(out), preset): m for m in methods}
         for f in as_completed(futs):
             m = futs[f]

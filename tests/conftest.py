@@ -3,11 +3,13 @@ but a station can only be wired into one closed loop, so loops are cached)."""
 
 from __future__ import annotations
 
-import os
-
 import pytest
 
-os.environ.setdefault("OMP_NUM_THREADS", "1")
+from mulsa_drake.parallel import init_worker
+
+# pytest -n 2 runs two processes on two cores: one native thread each, as the library's
+# own worker pools do (mulsa_drake.parallel).
+init_worker()
 
 
 @pytest.fixture(autouse=True, scope="session")

@@ -23,6 +23,7 @@ from pathlib import Path
 from mulsa_drake.config import Scenario, dump_scenario, load_scenario
 from mulsa_drake.data.recorder import condition_of, episode_id
 from mulsa_drake.data.store import Dataset, DatasetError
+from mulsa_drake.parallel import init_worker
 
 
 @dataclass
@@ -62,19 +63,6 @@ def scenario_for(base: Scenario, condition: str) -> Scenario:
 
 # ------------------------------------------------------------------ worker side
 _LOOPS: dict = {}
-
-
-def _worker_init() -> None:
-    import logging
-
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    logging.getLogger("drake").setLevel(logging.WARNING)
-    try:
-        import torch
-
-        torch.set_num_threads(1)
-    except ImportError:  # pragma: no cover - torch is a dependency
-        pass
 
 
 def _run_one(scenario_yaml: str, seed: int, out: str, keep_failed: bool) -> dict:
@@ -147,7 +135,7 @@ def collect(base: Scenario, conditions: list[str], demos_per_condition: int, out
                 inflight += 1
 
     ctx = mp.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init) as pool:
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=init_worker) as pool:
         schedule(pool)
         while pending:
             done, _ = wait(list(pending), return_when=FIRST_COMPLETED)
