@@ -24,11 +24,11 @@ from mulsa_drake.learning.testing import TINY_MODEL, TINY_WINDOW
 
 CONFIGS = {
     "paper": ({}, {}),
-    "quick": (dict(camera_resize_wh=(70, 52), camera_crop_wh=(64, 48), tactile_resize_wh=(70, 52),
+    "quick": (dict(camera_resize_wh=(64, 48), camera_crop_wh=(64, 48), tactile_resize_wh=(70, 52),
                    tactile_crop_wh=(64, 48)), dict(feature_dim=64, mlp_hidden=(256, 256))),
     "tiny": (TINY_WINDOW, TINY_MODEL),
     # the reproduce presets (mulsa_drake.reproduce.PRESETS): small conv encoders
-    "repro-quick": (dict(camera_resize_wh=(70, 52), camera_crop_wh=(64, 48), tactile_resize_wh=(70, 52),
+    "repro-quick": (dict(camera_resize_wh=(64, 48), camera_crop_wh=(64, 48), tactile_resize_wh=(70, 52),
                          tactile_crop_wh=(64, 48)),
                     dict(feature_dim=64, mlp_hidden=(256, 256), encoder="small_cnn", coord_conv=True)),
     "repro-cpu": ({}, dict(feature_dim=128, mlp_hidden=(512, 512), encoder="small_cnn", coord_conv=True)),

@@ -18,7 +18,7 @@ evaluation -> one report with our tables next to the paper's (``mulsa reproduce`
   modality over a MulSA trial).
 
 Presets (:data:`PRESETS`): ``quick`` (this 2-core CPU machine, well under an hour: small
-conv encoders on 64 x 48 frames, few epochs, 2 trials per condition, no Table 2), ``cpu``
+conv encoders on 64 x 48 frames, few epochs, 3 trials per condition, no Table 2), ``cpu``
 (a few hours here: 10 trials, Table 2, more epochs) and ``paper`` (the paper's model and
 training on a GPU, 10 trials). The report says which preset made it.
 
@@ -115,9 +115,10 @@ PRESETS: dict[str, ReproducePreset] = {
     "quick": ReproducePreset(
         name="quick",
         description=("reduced settings for a 2-core CPU: small 4-layer conv encoders instead of "
-                     "ResNet-18, frames 70 x 52 cropped to 64 x 48, D = 64, MLP (256, 256), 8 epochs, "
-                     "2 closed-loop trials per condition, no Table 2"),
-        real_objects=False, packing_trials_per_base=2, pouring_trials_per_mass=2, train_quick=True,
+                     "ResNet-18, camera frames 64 x 48 (no crop jitter), tactile 70 x 52 cropped to "
+                     "64 x 48, D = 64, MLP (256, 256), 8 epochs, 3 closed-loop trials per condition, "
+                     "no Table 2"),
+        real_objects=False, packing_trials_per_base=3, pouring_trials_per_mass=3, train_quick=True,
         train=dict(encoder="small_cnn", epochs=8, lr=1e-3, early_stopping_patience=None, val_fraction=0.1,
                    num_threads=2, coord_conv=True),
         packing_time_limit=30.0, videos=1, replays=1),

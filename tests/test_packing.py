@@ -110,6 +110,33 @@ def test_expert_feels_its_way_with_contact_in_every_observation(base, packing_sc
     assert loads[slide[-1] + 1:].max() < 0.5  # off the bump's edge: free insertion
 
 
+@pytest.mark.parametrize("base", ["left_flat", "back_flat"])
+def test_expert_aligns_without_a_limit_cycle(base, packing_scenario_factory):
+    """The alignment goes straight to the pocket and stops: with the arm lagging its
+    command by a few ticks, a dead band narrower than the overshoot (0.3 mm, before) kept
+    the expert circling the target for up to 10 s, labels no camera frame can explain."""
+    loop = _loop(packing_scenario_factory(base), lambda st: packing.make_expert(st, noise_prob=0.0))
+    for seed in (2, 7):
+        actions, phases = [], []
+
+        def on_tick(ctx):
+            mem = loop.policy.GetMyContextFromRoot(ctx).get_abstract_state(0).get_value()
+            phases.append(mem["phase"])
+            actions.append(loop.policy.GetMyContextFromRoot(ctx).get_discrete_state(0).value().copy())
+
+        outcome = loop.run(seed, on_tick=on_tick)
+        assert outcome.success, outcome
+        a = np.array(actions)[np.array(phases) == packing.ALIGN][:, :2]
+        step = loop.station.scenario.packing.step
+        dx, dy = np.abs(outcome.info["start_offset_xy"])
+        for axis, d in ((0, dx), (1, dy)):
+            moves = a[:, axis][a[:, axis] != 0]
+            reversals = int(np.sum(np.diff(moves) != 0))
+            assert reversals <= 1, f"seed {seed} axis {axis}: {reversals} reversals"
+            assert len(moves) * step <= d + 8 * step, f"seed {seed} axis {axis}: path {len(moves) * step} m"
+        assert len(a) * step <= max(dx, dy) + 10 * step
+
+
 @pytest.mark.parametrize("base, should_pass", [
     ("hard_slanted", False), ("back_flat", False), ("left_flat", False), ("soft_slanted", True),
     ("real_objects", False),

@@ -148,7 +148,10 @@ class TrainConfig:
         return cls(**d)
 
 
-_QUICK_WINDOW = dict(camera_resize_wh=(70, 52), camera_crop_wh=(64, 48),
+# The quick camera frames are resized straight to 64 x 48, with no random crop: the simulated
+# camera never moves, so the object's position in the image is the alignment cue, and at about
+# 5 mm per pixel a crop jitter of +-3 px would move it by +-15 mm, as far as the start offsets.
+_QUICK_WINDOW = dict(camera_resize_wh=(64, 48), camera_crop_wh=(64, 48),
                      tactile_resize_wh=(70, 52), tactile_crop_wh=(64, 48))
 _QUICK_MODEL = dict(feature_dim=64, mlp_hidden=(256, 256), lstm_hidden=64)
 _QUICK_TRAIN = dict(epochs=8, lr=3e-4, early_stopping_patience=4)
@@ -159,7 +162,8 @@ def make_train_config(method: str = "mulsa", modalities: str = "vat", *, quick: 
     """Paper config (or the quick one), with any TrainConfig / ModelConfig / WindowConfig
     field overridden by keyword. The model's input sizes follow the window unless given.
 
-    Quick config: frames resized to 70 x 52 and cropped to 64 x 48, D = 64, MLP (256, 256),
+    Quick config: camera frames resized to 64 x 48 (no crop jitter), tactile frames resized
+    to 70 x 52 and cropped to 64 x 48, D = 64, MLP (256, 256),
     LSTM hidden 64, 8 epochs, lr 3e-4, patience 4. Audio stays 64 x 50.
     """
     if method not in METHODS:

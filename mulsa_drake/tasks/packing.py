@@ -268,8 +268,10 @@ ALIGN, DESCEND, BACK_OFF, SHIFT, INSERT, SLIDE = range(6)
 class ScriptedPackingPolicy(LeafSystem):
     """A person's packing strategy as a 10 Hz state machine.
 
-    Align the object above the opening's centre (where the base is seen),
-    descending meanwhile while well above it; descend until contact is felt (the
+    Align the object above the opening's centre (where the base is seen) to within
+    ``align_tolerance`` (m) per axis, descending meanwhile while well above it (the
+    tolerance is wider than the overshoot of the lagging arm, so the alignment stops
+    instead of circling the target); descend until contact is felt (the
     load the grasp carries rises above ``contact_threshold``), then respond:
 
     * ``push`` keeps descending (squeezes a soft bump);
@@ -301,6 +303,7 @@ class ScriptedPackingPolicy(LeafSystem):
     def __init__(self, scene: PackingScene, *, response: str | None = None, react: bool = True,
                  rate_hz: float = 10.0, step: float = 5e-4, contact_threshold: float = 2.0,
                  shift: float | None = None, align_noise: float = 0.0008, noise_prob: float = 0.05,
+                 align_tolerance: float = 0.001,
                  approach_clearance: float = 0.008, slide_load: tuple[float, float] = (1.0, 5.0),
                  release_ticks: int = 3, max_slide: float = 0.040, scene_graph=None, plant=None):
         super().__init__()
@@ -323,6 +326,7 @@ class ScriptedPackingPolicy(LeafSystem):
         self._release_ticks = int(release_ticks)
         self._max_slide_ticks = int(round(max_slide / step))
         self._align_noise = align_noise
+        self._align_tolerance = float(align_tolerance)
         self._noise_prob = noise_prob
         self._approach_clearance = approach_clearance
         self._base_code = base_code(scene.base_name)
@@ -382,7 +386,7 @@ class ScriptedPackingPolicy(LeafSystem):
         phase = mem["phase"]
         err = mem["target_xy"] - X_WT.translation()[:2]
         if phase == ALIGN:
-            a[:2] = np.where(np.abs(err) > 0.6 * self._step, np.sign(err), 0.0)
+            a[:2] = np.where(np.abs(err) > self._align_tolerance, np.sign(err), 0.0)
             tip_height = (X_WT @ self._p_TTip)[2] - self._p_target[2]
             if tip_height > self._approach_clearance:
                 a[2] = -1
