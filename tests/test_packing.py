@@ -119,7 +119,7 @@ def test_expert_aligns_without_a_limit_cycle(base, packing_scenario_factory):
     for seed in (2, 7):
         actions, phases = [], []
 
-        def on_tick(ctx):
+        def on_tick(ctx, phases=phases, actions=actions):
             mem = loop.policy.GetMyContextFromRoot(ctx).get_abstract_state(0).get_value()
             phases.append(mem["phase"])
             actions.append(loop.policy.GetMyContextFromRoot(ctx).get_discrete_state(0).value().copy())
