@@ -8,7 +8,9 @@ seed 0): physics + control only, then with all sensors (camera 320x240 at 10 Hz,
 GelSight pads at 30 Hz, the microphone at 44.1 kHz with the bead sound). Target >= 2.
 Unless --no-before, the same two rows first as before the diff-IK velocity hold (the QP
 re-solved at every plant step; station.build_station(hold_ik_velocity=False)), side by
-side in the same run.
+side in the same run. The current station's two rows run twice: with the native thread pools
+as they load (OpenBLAS and OpenMP, one thread per core) and limited to one thread each (what
+the library's worker processes use, mulsa_drake.parallel), side by side.
 (2) The expert's |poured - 40 g| over N test trials (fixed cup shifted) per initial mass:
 mean +- std, max, spill, success rate. Target mean <= 1.5 g (the paper's MulSA: 1.41 g).
 The expert does not use the camera, so (2) runs without it.
@@ -17,17 +19,17 @@ The expert does not use the camera, so (2) runs without it.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import time
 
-os.environ.setdefault("OMP_NUM_THREADS", "1")
+import numpy as np
+from threadpoolctl import threadpool_limits
 
-import numpy as np  # noqa: E402
-
-from mulsa_drake.config import Scenario  # noqa: E402
-from mulsa_drake.episodes import expert_for, task_for  # noqa: E402
-from mulsa_drake.station import build_station  # noqa: E402
-from mulsa_drake.tasks.common import EpisodeLoop  # noqa: E402
+from mulsa_drake.config import Scenario
+from mulsa_drake.episodes import expert_for, task_for
+from mulsa_drake.station import build_station
+from mulsa_drake.tasks.common import EpisodeLoop
 
 
 def _scenario(m0: float, *, sensors: bool, camera: bool, test_trial: bool = True,
@@ -59,17 +61,21 @@ def realtime_table(seed: int, time_steps, before: bool = True) -> list[tuple]:
     by side with the current one in this run."""
     configs = []
     if before:
-        configs += [("before: physics + control only (diff-IK QP at every plant step)", False, None, False),
-                    (f"before: {SENSORS}", True, None, False)]
-    configs += [("physics + control only", False, None, True), (SENSORS, True, None, True)]
-    configs += [(f"all sensors, plant time_step {dt * 1e3:g} ms", True, dt, True) for dt in time_steps]
+        configs += [("before: physics + control only (diff-IK QP at every plant step)", False, None, False, False),
+                    (f"before: {SENSORS}", True, None, False, False)]
+    configs += [("physics + control only", False, None, True, False), (SENSORS, True, None, True, False),
+                ("physics + control only, one native thread", False, None, True, True),
+                (f"{SENSORS}, one native thread", True, None, True, True)]
+    configs += [(f"all sensors, plant time_step {dt * 1e3:g} ms", True, dt, True, False) for dt in time_steps]
     rows = []
-    for label, sensors, dt, hold in configs:
+    for label, sensors, dt, hold, one_thread in configs:
         sc = _scenario(100.0, sensors=sensors, camera=sensors, test_trial=False, time_step=dt)
         loop = _loop(sc, hold)
-        c0, t0 = time.process_time(), time.perf_counter()
-        out = loop.run(seed)
-        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+        limits = threadpool_limits(limits=1) if one_thread else contextlib.nullcontext()
+        with limits:
+            c0, t0 = time.process_time(), time.perf_counter()
+            out = loop.run(seed)
+            wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         rows.append((label, out.sim_time, wall, out.sim_time / wall, out.sim_time / cpu, out.info["error_g"]))
         print(f"  {label}: {out.sim_time:.1f} s in {wall:.1f} s ({cpu:.1f} s CPU)", flush=True)
     return rows
@@ -94,7 +100,9 @@ def error_table(seeds: int, workers: int) -> list[tuple]:
     if workers > 1:
         import multiprocessing as mp
 
-        with mp.get_context("spawn").Pool(workers) as pool:
+        from mulsa_drake.parallel import init_worker
+
+        with mp.get_context("spawn").Pool(workers, initializer=init_worker) as pool:
             results = [r for chunk in pool.map(_episodes, jobs) for r in chunk]
     else:
         results = [r for job in jobs for r in _episodes(job)]

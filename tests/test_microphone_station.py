@@ -195,7 +195,7 @@ def _push(base: str, seed: int, noise_floor: float = 0.0, probe_hz: float = PROB
     sc = _scenario(base, noise_floor, start_height_range=[-0.016, -0.012], start_xy_range=0.004)
     st = build_station(sc)
     probe = _Probe(st)
-    return _run(st, packing.ScriptedPackingPolicy(st.scene, response="push"),
+    return _run(st, packing.ScriptedPackingPolicy(st.scene, response="push", align_noise=0.0),
                 _StopAfterContact(sc, probe, WINDOW), seed, probe, probe_hz)
 
 

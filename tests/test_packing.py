@@ -115,7 +115,7 @@ def test_expert_aligns_without_a_limit_cycle(base, packing_scenario_factory):
     """The alignment goes straight to the pocket and stops: with the arm lagging its
     command by a few ticks, a dead band narrower than the overshoot (0.3 mm, before) kept
     the expert circling the target for up to 10 s, labels no camera frame can explain."""
-    loop = _loop(packing_scenario_factory(base), lambda st: packing.make_expert(st, noise_prob=0.0))
+    loop = _loop(packing_scenario_factory(base), lambda st: packing.make_expert(st, noise_prob=0.0, align_noise=0.0))
     for seed in (2, 7):
         actions, phases = [], []
 

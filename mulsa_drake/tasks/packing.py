@@ -263,6 +263,8 @@ EXPERT_RESPONSE = {
 _SHIFT = {"avoid_back": (1, 0), "avoid_front": (-1, 0), "avoid_right": (0, -1), "avoid_front_right": (-1, -1)}
 
 ALIGN, DESCEND, BACK_OFF, SHIFT, INSERT, SLIDE = range(6)
+ALIGN_NOISE = 0.008  # m: the expert's alignment-target variation on the printed bases
+REAL_ALIGN_NOISE = 0.0008  # m: in the real-object box
 
 
 class ScriptedPackingPolicy(LeafSystem):
@@ -292,8 +294,12 @@ class ScriptedPackingPolicy(LeafSystem):
     contact entirely (the blind straight-down policy).
 
     DART-style variation (seeded): the alignment target is perturbed by up to
-    ``align_noise`` and with probability ``noise_prob`` a tick's x/y action is
-    replaced by a random one during alignment and insertion.
+    ``align_noise`` (m, per axis; default 8 mm on the printed bases, whose bump spans
+    the pocket so every response works from such offsets, and 0.8 mm in the cluttered
+    real-object box) and with probability ``noise_prob`` a tick's x/y action is
+    replaced by a random one during alignment and insertion. The wide alignment
+    variation puts the contact at many places in the camera's view, so a policy must
+    take the response from touch and sound rather than from where the object is seen.
 
     Inputs ``panda.tcp_pose_measured``, ``object.force_W`` (and
     ``plant.contact_results`` for ``by_contact``); output ``action`` (3).
@@ -302,7 +308,7 @@ class ScriptedPackingPolicy(LeafSystem):
 
     def __init__(self, scene: PackingScene, *, response: str | None = None, react: bool = True,
                  rate_hz: float = 10.0, step: float = 5e-4, contact_threshold: float = 2.0,
-                 shift: float | None = None, align_noise: float = 0.0008, noise_prob: float = 0.05,
+                 shift: float | None = None, align_noise: float | None = None, noise_prob: float = 0.05,
                  align_tolerance: float = 0.001,
                  approach_clearance: float = 0.008, slide_load: tuple[float, float] = (1.0, 5.0),
                  release_ticks: int = 3, max_slide: float = 0.040, scene_graph=None, plant=None):
@@ -325,7 +331,11 @@ class ScriptedPackingPolicy(LeafSystem):
         self._slide_load = tuple(float(f) for f in slide_load)
         self._release_ticks = int(release_ticks)
         self._max_slide_ticks = int(round(max_slide / step))
-        self._align_noise = align_noise
+        if align_noise is None:
+            align_noise = REAL_ALIGN_NOISE if scene.base_name == "real_objects" else ALIGN_NOISE
+        if align_noise < 0:
+            raise ValueError(f"align_noise must be >= 0 m, got {align_noise}")
+        self._align_noise = float(align_noise)
         self._align_tolerance = float(align_tolerance)
         self._noise_prob = noise_prob
         self._approach_clearance = approach_clearance
