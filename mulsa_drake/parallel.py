@@ -4,8 +4,8 @@ The worker pools run one process per core. Each process must then keep to one th
 numpy's and Drake's OpenBLAS and the OpenMP runtimes (libgomp) otherwise start one
 thread per core in every process, and two 2-thread processes on two cores run slower
 together than one alone. Measured here (2 cores), a packing trial of MulSA (V+A): real-time
-factor 1.64 alone; two at once, 0.75 each with the default pools and 1.64 each with one
-thread per process.
+factor 1.64 alone; two at once, 0.75 each with the default pools and 1.55-1.58 each with
+one thread per process.
 """
 
 from __future__ import annotations
