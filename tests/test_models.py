@@ -17,7 +17,8 @@ def test_committed_models_match_generator():
     for rel, text in modelgen.generated_files().items():
         path = models_dir() / rel
         assert path.is_file(), f"{rel} missing: run python -m mulsa_drake.modelgen"
-        assert path.read_text() == text, f"{rel} is stale: run python -m mulsa_drake.modelgen"
+        now = path.read_bytes() if isinstance(text, bytes) else path.read_text()
+        assert now == text, f"{rel} is stale: run python -m mulsa_drake.modelgen"
 
 
 def _panda_plant():
@@ -123,8 +124,54 @@ def test_camera_renders_low_poly_arm_and_meshcat_the_primitives():
     for i, (p0, p1, r) in modelgen._arm_capsules().items():
         v = np.array([[float(x) for x in line.split()[1:]] for line in
                       (models_dir() / f"panda/meshes/link{i}_camera.obj").read_text().splitlines()
-                      if line.startswith("v ")])
+                      if line.startswith("v ")])[: modelgen.capsule_vertex_count()]  # then the housing
         a, b = np.asarray(p0, float), np.asarray(p1, float)
         u = np.clip((v - a) @ (b - a) / ((b - a) @ (b - a)), 0.0, 1.0)
         dist = np.linalg.norm(v - (a + u[:, None] * (b - a)), axis=1)
         assert dist == pytest.approx(np.full(len(v), r), abs=2e-6)
+
+
+@pytest.mark.parametrize("task,base", [("pouring", None), ("packing", "soft_slanted")])
+def test_camera_meshes_render_like_the_primitives(task, base):
+    """The camera draws one mesh per body (palette textures for several colours); drawing the
+    primitives Meshcat shows instead gives the same frame (mean difference < 0.3 grey levels,
+    under 0.3 % of the pixels off by more than 10: edge pixels of the low-poly capsules)."""
+    from pydrake.geometry import PerceptionProperties, RenderLabel, Role
+
+    from mulsa_drake.config import Scenario
+    from mulsa_drake.station import build_station
+
+    def frame(primitives: bool):
+        sc = Scenario()
+        sc.task = task
+        if base:
+            sc.packing.base = base
+        sc.gelsight.enabled = sc.microphone.enabled = False
+        station = build_station(sc.validate())
+        sg, ins = station.scene_graph, station.scene_graph.model_inspector()
+        perceived = set(ins.GetAllGeometryIds(Role.kPerception))
+        bodies = [ins.GetFrameId(i) for i in perceived]
+        assert len(bodies) == len(set(bodies)), "one camera geometry per body"
+        if primitives:
+            sid = station.plant.get_source_id()
+            for gid in perceived:
+                if ins.GetName(gid).endswith("camera") or ins.GetName(gid).endswith("camera_mesh"):
+                    sg.RemoveRole(sid, gid, Role.kPerception)
+            for gid in ins.GetAllGeometryIds(Role.kIllustration):
+                if gid in perceived:
+                    continue
+                props = PerceptionProperties()
+                props.AddProperty("phong", "diffuse",
+                                  ins.GetIllustrationProperties(gid).GetProperty("phong", "diffuse"))
+                props.AddProperty("label", "id", RenderLabel(1))
+                sg.AssignRole(sid, gid, props)
+        ctx = station.diagram.CreateDefaultContext()
+        station.plant.SetPositions(station.plant.GetMyMutableContextFromRoot(ctx),
+                                   station.plant.GetPositions(station.plant.GetMyContextFromRoot(ctx)))
+        cam = station.systems["camera"].sensor
+        return cam.color_image_output_port().Eval(cam.GetMyContextFromRoot(ctx)).data[..., :3].astype(int)
+
+    meshes, prims = frame(False), frame(True)
+    d = np.abs(meshes - prims)
+    assert d.mean() < 0.3 and (d.max(-1) > 10).mean() < 0.003, (d.mean(), (d.max(-1) > 10).mean())
+    assert meshes.std() > 10  # the scene is in view, not a blank frame

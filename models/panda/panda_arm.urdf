@@ -27,13 +27,13 @@
     </visual>
     <visual name="link0_camera">
       <geometry><mesh filename="package://mulsa_drake_models/panda/meshes/link0_camera.obj"/></geometry>
-      <material name="link0_camera_mat"><color rgba="0.93 0.93 0.93 1"/></material>
       <drake:illustration_properties enabled="false"/>
     </visual>
     <visual name="link0_plate">
       <origin xyz="0 0 0.005"/>
       <geometry><box size="0.24 0.2 0.01"/></geometry>
       <material name="link0_plate_mat"><color rgba="0.25 0.25 0.27 1"/></material>
+      <drake:perception_properties enabled="false"/>
     </visual>
   </link>
   <link name="panda_link1">
@@ -62,13 +62,13 @@
     </visual>
     <visual name="link1_camera">
       <geometry><mesh filename="package://mulsa_drake_models/panda/meshes/link1_camera.obj"/></geometry>
-      <material name="link1_camera_mat"><color rgba="0.93 0.93 0.93 1"/></material>
       <drake:illustration_properties enabled="false"/>
     </visual>
     <visual name="link1_joint">
       <origin xyz="0 0 0"/>
       <geometry><cylinder radius="0.064" length="0.04"/></geometry>
       <material name="link1_joint_mat"><color rgba="0.25 0.25 0.27 1"/></material>
+      <drake:perception_properties enabled="false"/>
     </visual>
   </link>
   <link name="panda_link2">
@@ -97,13 +97,13 @@
     </visual>
     <visual name="link2_camera">
       <geometry><mesh filename="package://mulsa_drake_models/panda/meshes/link2_camera.obj"/></geometry>
-      <material name="link2_camera_mat"><color rgba="0.93 0.93 0.93 1"/></material>
       <drake:illustration_properties enabled="false"/>
     </visual>
     <visual name="link2_joint">
       <origin xyz="0 0 0"/>
       <geometry><cylinder radius="0.064" length="0.04"/></geometry>
       <material name="link2_joint_mat"><color rgba="0.25 0.25 0.27 1"/></material>
+      <drake:perception_properties enabled="false"/>
     </visual>
   </link>
   <link name="panda_link3">
@@ -132,13 +132,13 @@
     </visual>
     <visual name="link3_camera">
       <geometry><mesh filename="package://mulsa_drake_models/panda/meshes/link3_camera.obj"/></geometry>
-      <material name="link3_camera_mat"><color rgba="0.93 0.93 0.93 1"/></material>
       <drake:illustration_properties enabled="false"/>
     </visual>
     <visual name="link3_joint">
       <origin xyz="0 0 0"/>
       <geometry><cylinder radius="0.059" length="0.04"/></geometry>
       <material name="link3_joint_mat"><color rgba="0.25 0.25 0.27 1"/></material>
+      <drake:perception_properties enabled="false"/>
     </visual>
   </link>
   <link name="panda_link4">
@@ -167,13 +167,13 @@
     </visual>
     <visual name="link4_camera">
       <geometry><mesh filename="package://mulsa_drake_models/panda/meshes/link4_camera.obj"/></geometry>
-      <material name="link4_camera_mat"><color rgba="0.93 0.93 0.93 1"/></material>
       <drake:illustration_properties enabled="false"/>
     </visual>
     <visual name="link4_joint">
       <origin xyz="0 0 0"/>
       <geometry><cylinder radius="0.059" length="0.04"/></geometry>
       <material name="link4_joint_mat"><color rgba="0.25 0.25 0.27 1"/></material>
+      <drake:perception_properties enabled="false"/>
     </visual>
   </link>
   <link name="panda_link5">
@@ -202,13 +202,13 @@
     </visual>
     <visual name="link5_camera">
       <geometry><mesh filename="package://mulsa_drake_models/panda/meshes/link5_camera.obj"/></geometry>
-      <material name="link5_camera_mat"><color rgba="0.93 0.93 0.93 1"/></material>
       <drake:illustration_properties enabled="false"/>
     </visual>
     <visual name="link5_joint">
       <origin xyz="0 0 0"/>
       <geometry><cylinder radius="0.054" length="0.04"/></geometry>
       <material name="link5_joint_mat"><color rgba="0.25 0.25 0.27 1"/></material>
+      <drake:perception_properties enabled="false"/>
     </visual>
   </link>
   <link name="panda_link6">
@@ -237,13 +237,13 @@
     </visual>
     <visual name="link6_camera">
       <geometry><mesh filename="package://mulsa_drake_models/panda/meshes/link6_camera.obj"/></geometry>
-      <material name="link6_camera_mat"><color rgba="0.93 0.93 0.93 1"/></material>
       <drake:illustration_properties enabled="false"/>
     </visual>
     <visual name="link6_joint">
       <origin xyz="0 0 0"/>
       <geometry><cylinder radius="0.049" length="0.04"/></geometry>
       <material name="link6_joint_mat"><color rgba="0.25 0.25 0.27 1"/></material>
+      <drake:perception_properties enabled="false"/>
     </visual>
   </link>
   <link name="panda_link7">
@@ -272,13 +272,13 @@
     </visual>
     <visual name="link7_camera">
       <geometry><mesh filename="package://mulsa_drake_models/panda/meshes/link7_camera.obj"/></geometry>
-      <material name="link7_camera_mat"><color rgba="0.93 0.93 0.93 1"/></material>
       <drake:illustration_properties enabled="false"/>
     </visual>
     <visual name="link7_joint">
       <origin xyz="0 0 0"/>
       <geometry><cylinder radius="0.044" length="0.04"/></geometry>
       <material name="link7_joint_mat"><color rgba="0.25 0.25 0.27 1"/></material>
+      <drake:perception_properties enabled="false"/>
     </visual>
   </link>
   <joint name="panda_joint1" type="revolute">

@@ -11,11 +11,17 @@
       <origin xyz="0 0 0.035"/>
       <geometry><box size="0.06 0.2 0.07"/></geometry>
       <material name="hand_mat"><color rgba="0.93 0.93 0.93 1"/></material>
+      <drake:perception_properties enabled="false"/>
     </visual>
     <visual name="hand_mount">
       <origin xyz="0 0 0.005"/>
       <geometry><cylinder radius="0.04" length="0.01"/></geometry>
       <material name="hand_mount_mat"><color rgba="0.25 0.25 0.27 1"/></material>
+      <drake:perception_properties enabled="false"/>
+    </visual>
+    <visual name="hand_camera">
+      <geometry><mesh filename="package://mulsa_drake_models/panda/meshes/hand_camera.obj"/></geometry>
+      <drake:illustration_properties enabled="false"/>
     </visual>
     <collision name="hand_collision">
       <origin xyz="0 0 0.035"/>
@@ -39,11 +45,17 @@
       <origin xyz="0 0.009 0.03"/>
       <geometry><box size="0.022 0.012 0.06"/></geometry>
       <material name="left_finger_mat"><color rgba="0.25 0.25 0.27 1"/></material>
+      <drake:perception_properties enabled="false"/>
     </visual>
     <visual name="left_gel">
       <origin xyz="0 0.0015 0.045"/>
       <geometry><box size="0.018 0.003 0.024"/></geometry>
       <material name="left_gel_mat"><color rgba="0.75 0.78 0.85 1"/></material>
+      <drake:perception_properties enabled="false"/>
+    </visual>
+    <visual name="left_finger_camera">
+      <geometry><mesh filename="package://mulsa_drake_models/panda/meshes/finger_camera.obj"/></geometry>
+      <drake:illustration_properties enabled="false"/>
     </visual>
     <collision name="left_finger_collision">
       <origin xyz="0 0.009 0.03"/>
@@ -96,11 +108,17 @@
       <origin xyz="0 0.009 0.03"/>
       <geometry><box size="0.022 0.012 0.06"/></geometry>
       <material name="right_finger_mat"><color rgba="0.25 0.25 0.27 1"/></material>
+      <drake:perception_properties enabled="false"/>
     </visual>
     <visual name="right_gel">
       <origin xyz="0 0.0015 0.045"/>
       <geometry><box size="0.018 0.003 0.024"/></geometry>
       <material name="right_gel_mat"><color rgba="0.75 0.78 0.85 1"/></material>
+      <drake:perception_properties enabled="false"/>
+    </visual>
+    <visual name="right_finger_camera">
+      <geometry><mesh filename="package://mulsa_drake_models/panda/meshes/finger_camera.obj"/></geometry>
+      <drake:illustration_properties enabled="false"/>
     </visual>
     <collision name="right_finger_collision">
       <origin xyz="0 0.009 0.03"/>
