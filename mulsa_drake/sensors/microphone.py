@@ -1021,8 +1021,8 @@ class ContactMicrophone(LeafSystem):
             zr = res_state[2 * src] + 1j * res_state[2 * src + 1]
             if f_res > 0 and 0 < eta_res < 2 and f_res < 0.45 * self._fs and (
                     g_res > 0 or zr != 0):
-                p = np.exp((-np.pi * eta_res * f_res + 2j * np.pi * f_res) * ts)
-                pw = p**n  # p^0 .. p^N
+                lam = (-np.pi * eta_res * f_res + 2j * np.pi * f_res) * ts
+                pw = np.exp(lam * n)  # p^0 .. p^N, p = e^lam (7 us against 44 us for p**n)
                 yr = (pw[1:] * zr).imag  # ringing of the previous state
                 if u.any():
                     h = pw[:N].imag
