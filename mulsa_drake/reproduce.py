@@ -5,7 +5,7 @@ evaluation -> one report with our tables next to the paper's (``mulsa reproduce`
 
 * ``data/<task>/`` (and ``data/real_objects/`` for Table 2): scripted-expert demonstrations
   (:func:`mulsa_drake.data.collect.collect`, the paper's 10 per packing base, 10 for pouring
-  over both initial masses);
+  over both initial masses; ``quick``: 20 for pouring);
 * ``runs/<task>/<method>/``: one behaviour-cloning run per method
   (:func:`mulsa_drake.learning.train.train`): MulSA V+A+T, V, V+A, V+T, A+T (packing only:
   the paper's Table 3 has no A+T row), Direct Concat, Du et al.;
@@ -18,7 +18,8 @@ evaluation -> one report with our tables next to the paper's (``mulsa reproduce`
   modality over a MulSA trial).
 
 Presets (:data:`PRESETS`): ``quick`` (this 2-core CPU machine, well under an hour: small
-conv encoders on 64 x 48 frames, few epochs, 3 trials per condition, no Table 2), ``cpu``
+conv encoders on 64 x 48 frames, few epochs, 20 pouring demonstrations, 3 trials per
+condition, no Table 2), ``cpu``
 (a few hours here: 10 trials, Table 2, more epochs) and ``paper`` (the paper's model and
 training on a GPU, 10 trials). The report says which preset made it.
 
@@ -116,9 +117,12 @@ PRESETS: dict[str, ReproducePreset] = {
         name="quick",
         description=("reduced settings for a 2-core CPU: small 4-layer conv encoders instead of "
                      "ResNet-18, camera frames 64 x 48 (no crop jitter), tactile 70 x 52 cropped to "
-                     "64 x 48, D = 64, MLP (256, 256), 8 epochs, 3 closed-loop trials per condition, "
-                     "no Table 2"),
+                     "64 x 48, D = 64, MLP (256, 256), 8 epochs, 20 pouring demonstrations (10 per "
+                     "initial mass; the paper has 5), 3 closed-loop trials per condition, no Table 2"),
         real_objects=False, packing_trials_per_base=3, pouring_trials_per_mass=3, train_quick=True,
+        # With 5 pouring demonstrations per initial mass the small policies stopped 6-8 g short
+        # at 60 g or never poured (V+A+T 17.9 g error at 60 g); with 10 per mass, 2.8 g.
+        pouring_demos=20,
         train=dict(encoder="small_cnn", epochs=8, lr=1e-3, early_stopping_patience=None, val_fraction=0.1,
                    num_threads=2, coord_conv=True),
         packing_time_limit=30.0, videos=1, replays=1),
