@@ -121,11 +121,11 @@ def _segment_frame(p0, p1) -> tuple[np.ndarray, np.ndarray, float]:
 
 
 # The camera's meshes. The camera renders each body as one mesh (``*_camera.obj``,
-# perception only) while Meshcat draws its primitives (illustration only): the renderer's
-# cost grows with the number of geometries, not faces. SceneGraph moves every dynamic
-# perception geometry in RenderEngineVtk at each pose update (each plant step, whether or
-# not a frame is rendered) and VTK draws each as its own actor; the pouring cups' 2 x 17
-# boxes alone cost the camera-on pouring episode 1.2 s of 11.4 s. A body of several
+# perception only) while Meshcat draws its primitives (illustration only). SceneGraph moves
+# every dynamic perception geometry in RenderEngineVtk at each pose update (each plant step,
+# whether or not a frame is rendered) and VTK draws each as its own actor: the pouring cups'
+# 2 x 17 boxes cost the camera-on pouring episode 1.2 s of 11.4 s (merging the arm's, hand's
+# and scale's 13 geometries saved only ~1.5 % more). A body of several
 # colours gets a palette texture (``*_camera.png``, one swatch per colour, and an MTL
 # file): every face takes one swatch's centre as its texture coordinate, so it renders in
 # exactly that colour. The arm's links are smooth capsules (VTK tessellates every sphere
