@@ -370,7 +370,8 @@ def test_back_and_left_flat_are_told_apart_by_touch(flat_pushes, source):
     "bump's own moment only changes the load share between the pads (test above). Holding the "
     "TCP (robot.tcp_stiffness) removes the drag but leaves no tilt to see (< 0.01 deg): the "
     "friction-held two-pad grasp has no elastic mode for the bumps' small moments (the plant "
-    "has no gel shear compliance). See docs/gelsight.md, 'In the packing station'."))
+    "has no gel shear compliance; adding it, tried, still turns both about the normal, "
+    "2.1 deg apart). See docs/gelsight.md, 'In the packing station'."))
 def test_flat_bumps_tilt_the_peg_about_different_axes(flat_pushes):
     """The paper: the two flat bumps tilt the peg in different directions. Measured here from
     the plant: the peg's rotation in the grasp 0.3 s after the 2 N contact, mean axis per base;
