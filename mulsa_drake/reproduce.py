@@ -18,8 +18,8 @@ evaluation -> one report with our tables next to the paper's (``mulsa reproduce`
   modality over a MulSA trial).
 
 Presets (:data:`PRESETS`): ``quick`` (this 2-core CPU machine, well under an hour: small
-conv encoders on 64 x 48 frames, few epochs, 20 pouring demonstrations, 3 trials per
-condition, no Table 2), ``cpu``
+conv encoders on 64 x 48 frames, few epochs, 20 pouring demonstrations, 5 trials per
+packing base and 4 per initial mass, no Table 2), ``cpu``
 (a few hours here: 10 trials, Table 2, more epochs) and ``paper`` (the paper's model and
 training on a GPU, 10 trials). The report says which preset made it.
 
@@ -118,8 +118,11 @@ PRESETS: dict[str, ReproducePreset] = {
         description=("reduced settings for a 2-core CPU: small 4-layer conv encoders instead of "
                      "ResNet-18, camera frames 64 x 48 (no crop jitter), tactile 70 x 52 cropped to "
                      "64 x 48, D = 64, MLP (256, 256), 8 epochs, 20 pouring demonstrations (10 per "
-                     "initial mass; the paper has 5), 3 closed-loop trials per condition, no Table 2"),
-        real_objects=False, packing_trials_per_base=3, pouring_trials_per_mass=3, train_quick=True,
+                     "initial mass; the paper has 5), 5 closed-loop trials per packing base and 4 per "
+                     "initial mass, no Table 2"),
+        # With 3 trials per condition a base's 95 % Wilson interval at 2 of 3 is [0.21, 0.94]:
+        # the findings' differences of 0.25 were left to chance. 5 and 4 fit the budget.
+        real_objects=False, packing_trials_per_base=5, pouring_trials_per_mass=4, train_quick=True,
         # With 5 pouring demonstrations per initial mass the small policies stopped 6-8 g short
         # at 60 g or never poured (V+A+T 17.9 g error at 60 g); with 10 per mass, 2.8 g.
         pouring_demos=20,

@@ -57,6 +57,15 @@ def test_responses_exclude_each_other_on_the_slanted_pair(packing_scenario_facto
     assert not push_on_hard.success and not avoid_on_soft.success
 
 
+def test_expert_rejects_bad_settings(packing_scenario_factory):
+    scene = build_station(packing_scenario_factory("back_flat")).scene
+    for kw, fragment in (({"slide_load": (5.0, 1.0)}, r"slide_load must be \(low, high\)"),
+                         ({"align_noise": -0.001}, "align_noise must be >= 0 m, got -0.001"),
+                         ({"response": "wiggle"}, "unknown response 'wiggle'; allowed: ")):
+        with pytest.raises(ValueError, match=fragment):
+            packing.ScriptedPackingPolicy(scene, **kw)
+
+
 def test_each_base_has_its_own_start_poses(packing_scenario_factory):
     """Demonstrations 0..9 of the four bases start from 40 different poses (the paper's
     random starts), not from the same 10 per base; and a seed's start is reproducible."""
