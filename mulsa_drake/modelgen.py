@@ -210,11 +210,12 @@ class CameraMesh:
         for idx, pts in ((b, bottom), (t, top)):
             self._flat_face(*outward(idx, pts), ci)
         if smooth_sides:
-            axis = np.mean(top, axis=0) - np.mean(bottom, axis=0)
+            c_bottom = np.mean(bottom, axis=0)
+            axis = np.mean(top, axis=0) - c_bottom
             axis /= np.linalg.norm(axis)
             n0 = len(self.vn) + 1
             for p in bottom:
-                r = p - np.mean(bottom, axis=0)
+                r = p - c_bottom
                 r -= axis * (r @ axis)
                 self.vn.append(r / np.linalg.norm(r))
         for a in range(m):

@@ -155,7 +155,7 @@ def test_camera_meshes_render_like_the_primitives(task, base):
         if primitives:
             sid = station.plant.get_source_id()
             for gid in perceived:
-                if ins.GetName(gid).endswith("camera") or ins.GetName(gid).endswith("camera_mesh"):
+                if ins.GetName(gid).endswith(("camera", "camera_mesh")):
                     sg.RemoveRole(sid, gid, Role.kPerception)
             for gid in ins.GetAllGeometryIds(Role.kIllustration):
                 if gid in perceived:
@@ -166,8 +166,6 @@ def test_camera_meshes_render_like_the_primitives(task, base):
                 props.AddProperty("label", "id", RenderLabel(1))
                 sg.AssignRole(sid, gid, props)
         ctx = station.diagram.CreateDefaultContext()
-        station.plant.SetPositions(station.plant.GetMyMutableContextFromRoot(ctx),
-                                   station.plant.GetPositions(station.plant.GetMyContextFromRoot(ctx)))
         cam = station.systems["camera"].sensor
         return cam.color_image_output_port().Eval(cam.GetMyContextFromRoot(ctx)).data[..., :3].astype(int)
 
