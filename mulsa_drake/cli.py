@@ -104,6 +104,12 @@ def _add_collect_parser(sub) -> None:
     pk.add_argument("--bases", nargs="+", default=list(g.PRINTED_BASES),
                     choices=list(g.PACKING_BASES), metavar="BASE",
                     help=f"bases to collect (default: the four printed ones; choose from {', '.join(g.PACKING_BASES)})")
+    pk.add_argument("--driver", type=Path, default=None, metavar="CHECKPOINT",
+                    help="DAgger data: this trained policy (run folder or checkpoint) drives and the expert "
+                         "labels every tick; every rollout is kept, failed or not")
+    pk.add_argument("--seed-offset", type=_seed, default=0,
+                    help="first seed per base (default 0; give DAgger rollouts seeds away from the "
+                         "demonstrations' and the evaluation's, e.g. 50000)")
     po = tasks.add_parser("pouring", help="pouring demonstrations",
                           description="Collect pouring demonstrations over the two initial masses (60 g, 100 g).")
     po.add_argument("--demos", type=_positive_int, default=10,
@@ -340,17 +346,22 @@ def cmd_collect(args) -> int:
         if args.demos % 2:
             raise CliError(f"--demos {args.demos} must be even: it is split evenly over 60 g and 100 g")
         conditions, per = ["mass_60", "mass_100"], args.demos // 2
+    extra = {}
+    if args.task == "packing":
+        extra = dict(driver=args.driver, seed_offset=args.seed_offset)
     try:
         report = collect(base, conditions, per, args.out, workers=args.workers, keep_failed=args.keep_failed,
-                         progress=not args.no_progress)
+                         progress=not args.no_progress, **extra)
     except (DatasetError, ConfigError, ValueError) as e:
         raise CliError(str(e)) from None
     print(f"{args.out}: {sum(report.successes.values())} demonstrations "
           f"({', '.join(f'{c} {n}' for c, n in report.successes.items())}); "
           f"{report.new_episodes} new episodes, {report.skipped} found from an earlier run; "
-          f"expert success rate {report.success_rate:.2f}; {report.wall_time:.0f} s")
+          f"{'policy' if extra.get('driver') else 'expert'} success rate {report.success_rate:.2f}; "
+          f"{report.wall_time:.0f} s")
     if report.failed_ids:
-        print("failed expert episodes (kept out of the dataset): " + ", ".join(report.failed_ids))
+        print(("failed policy rollouts (kept, with the expert's labels): " if extra.get("driver") else
+               "failed expert episodes (kept out of the dataset): ") + ", ".join(report.failed_ids))
     return 0
 
 

@@ -24,16 +24,17 @@ def task_for(scenario: Scenario):
     raise ValueError(f"unknown task {scenario.task!r}; allowed: packing, pouring")
 
 
-def expert_for(station: Station):
-    """The scripted expert policy for the station's task and condition."""
+def expert_for(station: Station, **kw):
+    """The scripted expert policy for the station's task and condition (``kw``: the
+    task's expert settings)."""
     if station.scenario.task == "packing":
         from mulsa_drake.tasks.packing import make_expert
 
-        return make_expert(station)
+        return make_expert(station, **kw)
     if station.scenario.task == "pouring":
         from mulsa_drake.tasks.pouring import make_expert as make_pouring_expert
 
-        return make_pouring_expert(station)
+        return make_pouring_expert(station, **kw)
     raise ValueError(f"no expert for task {station.scenario.task!r}")
 
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
-from pydrake.systems.framework import LeafSystem
+from pydrake.systems.framework import Diagram, DiagramBuilder, LeafSystem
 
 
 class ActionSequencePolicy(LeafSystem):
@@ -36,3 +36,37 @@ class ActionSequencePolicy(LeafSystem):
 
     def _calc(self, context, output):
         output.SetFromVector(context.get_discrete_state(self._state).get_value()[:-1])
+
+
+class ExpertLabelledPolicy(Diagram):
+    """A policy drives while an expert, fed the same inputs, labels every tick (DAgger,
+    Ross et al., AISTATS 2011): ``action`` is the driver's, ``expert_action`` the expert's,
+    which :class:`~mulsa_drake.data.recorder.EpisodeRecorder` stores as the label (and the
+    driver's as ``action.executed``). Input ports: the union of both systems' inputs, by name.
+    """
+
+    def __init__(self, driver: LeafSystem, expert: LeafSystem):
+        super().__init__()
+        if not expert.HasOutputPort("action"):
+            raise ValueError("the expert has no 'action' output port")
+        b = DiagramBuilder()
+        self.driver = b.AddNamedSystem("driver", driver)
+        self.expert = b.AddNamedSystem("expert", expert)
+        exported = {}
+        for system in (self.driver, self.expert):
+            for i in range(system.num_input_ports()):
+                port = system.get_input_port(i)
+                if port.get_name() in exported:
+                    b.ConnectInput(exported[port.get_name()], port)
+                else:
+                    exported[port.get_name()] = b.ExportInput(port, port.get_name())
+        b.ExportOutput(self.driver.GetOutputPort("action"), "action")
+        label = "expert_action" if expert.HasOutputPort("expert_action") else "action"
+        b.ExportOutput(self.expert.GetOutputPort(label), "expert_action")
+        b.BuildInto(self)
+
+    def reset(self, context, seed: int) -> None:
+        """Resets both systems' Context state for an episode of ``seed``."""
+        for system in (self.driver, self.expert):
+            if hasattr(system, "reset"):
+                system.reset(self.GetMutableSubsystemContext(system, context), seed)

@@ -174,6 +174,9 @@ def test_collect_rejects_bad_input_and_writes_nothing(tmp_path):
         (["collect", "packing", "--demos-per-base", "0", "--out", str(tmp_path / "a")], "positive integer"),
         (["collect", "sorting", "--out", str(tmp_path / "b")], "invalid choice: 'sorting'"),
         (["collect", "packing", "--bases", "round", "--out", str(tmp_path / "c")], "invalid choice: 'round'"),
+        (["collect", "packing", "--driver", str(tmp_path / "no_run"), "--out", str(tmp_path / "d")],
+         "no checkpoint"),
+        (["collect", "packing", "--seed-offset", "-1", "--out", str(tmp_path / "e")], "non-negative"),
     ]
     for args, fragment in cases:
         out = subprocess.run([sys.executable, "-m", "mulsa_drake.cli", *args], capture_output=True, text=True,
@@ -182,7 +185,7 @@ def test_collect_rejects_bad_input_and_writes_nothing(tmp_path):
         assert fragment in out.stderr, (args, out.stderr)
         assert "Traceback" not in out.stderr
     assert sorted(p.name for p in not_ds.iterdir()) == ["cat.jpg"]
-    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists() and not (tmp_path / "c").exists()
+    assert not any((tmp_path / d).exists() for d in "abcde")
 
 
 def test_dataset_of_another_task_is_refused(tmp_path):

@@ -10,6 +10,7 @@ from mulsa_drake.learning.dataset import (
     RandomBatchSampler,
     WindowConfig,
     WindowDataset,
+    keyframe_mask,
     parse_modalities,
     split_by_episode,
 )
@@ -221,3 +222,31 @@ def test_bad_inputs_raise_clear_errors(tiny_ds):
     with pytest.raises(ValueError, match="crop"):
         WindowConfig(camera_resize_wh=(30, 20), camera_crop_wh=(32, 24))
     assert parse_modalities("tav") == "vat"
+
+
+def test_keyframe_mask_marks_held_decisions_not_one_tick_perturbations():
+    # descend, a one-tick DART perturbation in x at tick 3, then at tick 6 the response:
+    # slide -x (held) while z regulates the load (one-tick z changes are not decisions).
+    a = np.zeros((14, 3), np.int64)
+    a[:, 2] = -1
+    a[3, 0] = 1
+    a[6:, 0] = -1
+    a[6:, 2] = [0, 0, 1, 0, 0, 1, 0, 0]
+    m = keyframe_mask(a, hold=5, span=3)
+    assert np.flatnonzero(m).tolist() == [6, 7, 8]
+    assert np.flatnonzero(keyframe_mask(a, hold=5, span=1)).tolist() == [6]
+    # soft bump: the push goes on, no decision is visible in the actions
+    assert not keyframe_mask(np.tile([0, 0, -1], (20, 1))).any()
+    with pytest.raises(ValueError, match="hold and span must be >= 1"):
+        keyframe_mask(a, hold=0)
+    with pytest.raises(ValueError, match=r"\(K, d\)"):
+        keyframe_mask(a[:, 0])
+
+
+def test_keyframe_weights_per_episode(tiny_ds):
+    w = tiny_ds.keyframe_weights(4.0, hold=2, span=1)
+    assert [len(x) for x in w] == [c.num_ticks for c in tiny_ds.caches]
+    for x, c in zip(w, tiny_ds.caches, strict=True):
+        np.testing.assert_array_equal(x, np.where(keyframe_mask(c.actions, 2, 1), 4.0, 1.0))
+    with pytest.raises(ValueError, match="keyframe weight must be > 0"):
+        tiny_ds.keyframe_weights(0.0)

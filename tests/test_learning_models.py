@@ -11,6 +11,7 @@ from mulsa_drake.learning.models import (
     build_model,
     class_weights_from_counts,
     count_parameters,
+    PolicyOutput,
     policy_loss,
 )
 from mulsa_drake.learning.testing import tiny_episodes, tiny_model_config, tiny_window
@@ -256,3 +257,25 @@ def test_mulsa_overfits_tiny_dataset():
             correct += int((model(b.inputs).class_index() == b.labels).sum())
             total += b.size
     assert correct / total > 0.95, correct / total
+
+
+@pytest.mark.parametrize("per_dim", [False, True])
+def test_sample_weights_give_the_weighted_mean_cross_entropy(per_dim):
+    g = torch.Generator().manual_seed(0)
+    actions = torch.tensor([[-1, 0, 1], [0, 0, -1], [1, 1, 1], [0, -1, 0]])
+    labels = torch.tensor([int(((a + 1) * torch.tensor([9, 3, 1])).sum()) for a in actions])
+    logits = torch.randn(4, 3, 3, generator=g) if per_dim else torch.randn(4, 27, generator=g)
+    out = PolicyOutput(logits)
+    cw = torch.rand(3, 3, generator=g) + 0.5 if per_dim else torch.rand(27, generator=g) + 0.5
+    plain, _ = policy_loss(out, labels, actions, class_weights=cw)
+    ones, _ = policy_loss(out, labels, actions, class_weights=cw, sample_weights=torch.ones(4))
+    torch.testing.assert_close(ones, plain)
+    # all the weight on window 2: its own (class-weighted) cross-entropy
+    only2, _ = policy_loss(out, labels, actions, sample_weights=torch.tensor([0.0, 0.0, 1.0, 0.0]))
+    one, _ = policy_loss(PolicyOutput(logits[2:3]), labels[2:3], actions[2:3])
+    torch.testing.assert_close(only2, one)
+    # window 0 weighted 3x equals window 0 listed three times
+    w, _ = policy_loss(out, labels, actions, class_weights=cw, sample_weights=torch.tensor([3.0, 1, 1, 1]))
+    idx = torch.tensor([0, 0, 0, 1, 2, 3])
+    rep, _ = policy_loss(PolicyOutput(logits[idx]), labels[idx], actions[idx], class_weights=cw)
+    torch.testing.assert_close(w, rep)

@@ -104,7 +104,8 @@ def test_train_from_args_quick_and_options(tmp_path):
     # authors'-code variants train too
     res2 = train(tiny_train_config("mulsa", "at", epochs=1, token_mode="per_modality",
                                    head="per_dim", aux_pose_head=True, class_weighting=True,
-                                   frame_sharing=False, device="cpu"), eps, tmp_path / "v")
+                                   frame_sharing=False, keyframe_weight=4.0, keyframe_hold=2,
+                                   device="cpu"), eps, tmp_path / "v")
     assert res2.history[0]["train_loss"] > 0
     res3 = train(tiny_train_config("du_lstm", "vt", epochs=1, task="packing"),
                  eps[:1], tmp_path / "d")
@@ -131,6 +132,10 @@ def test_bad_arguments_raise_clear_errors(tmp_path):
         train(tiny_train_config("mulsa", "v", epochs=1, task="pouring"), eps, tmp_path / "x")
     with pytest.raises(ValueError, match="empty dataset"):
         train(tiny_train_config("mulsa", "v", epochs=1), [], tmp_path / "x")
+    with pytest.raises(ValueError, match="keyframe_weight must be > 0"):
+        make_train_config("mulsa", "v", keyframe_weight=0.0)
+    with pytest.raises(ValueError, match="keyframe_span must be >= 1"):
+        make_train_config("mulsa", "v", keyframe_span=0)
     with pytest.raises(ValueError, match="does not match the window"):
         make_train_config("mulsa", "v", vision_hw=(10, 10))
     if not torch.cuda.is_available():

@@ -61,9 +61,40 @@ def test_expert_rejects_bad_settings(packing_scenario_factory):
     scene = build_station(packing_scenario_factory("back_flat")).scene
     for kw, fragment in (({"slide_load": (5.0, 1.0)}, r"slide_load must be \(low, high\)"),
                          ({"align_noise": -0.001}, "align_noise must be >= 0 m, got -0.001"),
-                         ({"response": "wiggle"}, "unknown response 'wiggle'; allowed: ")):
+                         ({"response": "wiggle"}, "unknown response 'wiggle'; allowed: "),
+                         ({"response_noise_prob": 1.5}, r"response_noise_prob must be in \[0, 1\], got 1.5"),
+                         ({"response_noise_ticks": 0}, "response_noise_ticks must be >= 1, got 0")):
         with pytest.raises(ValueError, match=fragment):
             packing.ScriptedPackingPolicy(scene, **kw)
+
+
+def test_dart_perturbed_response_runs_and_the_label_stays_the_experts(packing_scenario_factory):
+    """A perturbed response goes a wrong lateral way for ``response_noise_ticks`` ticks
+    while the label (``expert_action``, what the recorder stores as ``action``) is the
+    expert's slide -x off the back shelf; the expert still inserts."""
+    from mulsa_drake.data.recorder import EpisodeRecorder
+
+    loop = _loop(packing_scenario_factory("back_flat"),
+                 lambda st: packing.make_expert(st, noise_prob=0.0, response_noise_prob=1.0))
+    rec = EpisodeRecorder(loop)
+    outcome = loop.run(SEEDS[0], on_tick=rec.on_tick, observers=rec.observers())
+    assert outcome.success, outcome
+    arrays = rec.arrays()
+    lab, ex = arrays["action"].astype(int), arrays["action.executed"].astype(int)
+    differ = np.flatnonzero((lab != ex).any(1))
+    k = differ[0]
+    assert differ[:3].tolist() == [k, k + 1, k + 2]
+    assert (lab[k:k + 3, :2] == [-1, 0]).all()  # the label: the back-flat response
+    wrong = ex[k, :2]
+    assert (ex[k:k + 3, :2] == wrong).all() and np.abs(wrong).sum() == 1 and tuple(wrong) != (-1, 0)
+    np.testing.assert_array_equal(ex[:, 2], lab[:, 2])  # the load regulation is the expert's
+    assert lab[k - 1].tolist() == [0, 0, -1]  # the response's first tick: descending until then
+    # Without perturbations the label is what ran.
+    loop = _loop(packing_scenario_factory("back_flat"),
+                 lambda st: packing.make_expert(st, noise_prob=0.0, response_noise_prob=0.0))
+    rec = EpisodeRecorder(loop)
+    loop.run(SEEDS[0], on_tick=rec.on_tick, observers=rec.observers())
+    np.testing.assert_array_equal(rec.arrays()["action"], rec.arrays()["action.executed"])
 
 
 def test_each_base_has_its_own_start_poses(packing_scenario_factory):
@@ -110,12 +141,17 @@ def test_expert_feels_its_way_with_contact_in_every_observation(base, packing_sc
     loads, phases = np.array(loads), np.array(phases)
     slide = np.flatnonzero(phases == packing.SLIDE)
     assert len(slide) >= 10, "the expert never slid along the bump"
-    during = loads[slide[0]:slide[-1] - 2]  # up to the release ticks
-    assert during.max() < 8.0, "the slide pressed far harder than its regulated band"
-    in_contact = during > 0.3
-    assert in_contact.mean() > 0.9, f"contact lost during the slide: {np.round(during, 2)}"
-    gaps = np.diff(np.flatnonzero(np.r_[True, in_contact, True])) - 1
-    assert gaps.max() < 5, "a contact-free gap of 0.5 s or more inside the manoeuvre"
+    # One slide, or several when the object met the bump again after a release (the
+    # expert resumes; a DART-perturbed start can leave the object mid-slope at release).
+    runs = np.split(slide, np.flatnonzero(np.diff(slide) > 1) + 1)
+    for run in runs:
+        during = loads[run[0]:run[-1] - 2]  # up to the release ticks
+        assert during.max() < 8.0, "the slide pressed far harder than its regulated band"
+        in_contact = during > 0.3
+        assert in_contact.mean() > 0.9, f"contact lost during the slide: {np.round(during, 2)}"
+        gaps = np.diff(np.flatnonzero(np.r_[True, in_contact, True])) - 1
+        assert gaps.max() < 5, "a contact-free gap of 0.5 s or more inside the manoeuvre"
+    assert len(runs) <= 2
     assert loads[slide[-1] + 1:].max() < 0.5  # off the bump's edge: free insertion
 
 

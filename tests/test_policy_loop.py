@@ -165,7 +165,7 @@ def test_replaying_recorded_actions_reproduces_the_episode():
     # Row 0 is the expert's decision at t = 0 (used by the command at 0.1 s); the recorder's
     # first row is the decision at 0.1 s. The command at 0.1 s recorded it times the step.
     first = np.round(arrays["action.command"][0] / sc.packing.step)
-    seq = np.vstack([first, arrays["action"]]).astype(float)
+    seq = np.vstack([first, arrays["action.executed"]]).astype(float)
     st2 = build_station(sc)
     loop2 = EpisodeLoop(st2, ActionSequencePolicy(seq, sc.policy_rate_hz), task_for(sc))
     again, _ = run_trial(loop2, 4, record=EpisodeRecorder(loop2))  # same observer stops as the recording
@@ -223,3 +223,46 @@ def test_wilson_interval():
     assert wilson_interval(10, 10) == pytest.approx((0.7225, 1.0), abs=1e-4)
     lo, hi = wilson_interval(5, 10)
     assert lo == pytest.approx(0.2366, abs=1e-4) and hi == pytest.approx(0.7634, abs=1e-4)
+
+
+def test_expert_labelled_rollout_runs_the_policy_and_labels_with_the_expert(ckpt, tmp_path):
+    """DAgger data: the trained policy drives, the expert labels every tick."""
+    from mulsa_drake.data.collect import collect
+    from mulsa_drake.policies import ExpertLabelledPolicy
+
+    sc = small_scenario("back_flat", time_limit=1.0)
+    st = build_station(sc)
+    alone = EpisodeLoop(st, FusionPolicySystem(ckpt, st), task_for(sc))
+    driven = []
+    alone.run(50000, on_tick=lambda r: driven.append(
+        np.array(alone.diagram.GetOutputPort("policy.action").Eval(r))))
+    st = build_station(sc)  # a station belongs to one closed loop
+    pol = ExpertLabelledPolicy(FusionPolicySystem(ckpt, st), expert_for(st))
+    loop = EpisodeLoop(st, pol, task_for(sc))
+    executed, labels, expert_own = [], [], []
+
+    def on_tick(root):
+        pc = pol.GetMyContextFromRoot(root)
+        executed.append(np.array(pol.GetOutputPort("action").Eval(pc)))
+        labels.append(np.array(pol.GetOutputPort("expert_action").Eval(pc)))
+        ec = pol.GetSubsystemContext(pol.expert, pc)
+        expert_own.append(np.array(pol.expert.GetOutputPort("expert_action").Eval(ec)))
+
+    loop.run(50000, on_tick=on_tick)
+    np.testing.assert_array_equal(np.array(executed), np.array(driven))  # the expert does not drive
+    np.testing.assert_array_equal(np.array(labels), np.array(expert_own))
+    assert (np.array(labels) != np.array(executed)).any()  # an untrained policy is not the expert
+
+    rep = collect(sc, ["back_flat"], 1, tmp_path / "dagger", workers=1, seed_offset=50000, driver=ckpt,
+                  progress=False)
+    assert rep.new_episodes == 1
+    (rec,) = list(Dataset.open(tmp_path / "dagger").episodes())
+    assert rec.attrs["policy"] == "dagger" and rec.attrs["driver"] == str(ckpt / "best")
+    g = rec.group()
+    np.testing.assert_array_equal(g["action.executed"][...], np.array(driven).round().astype(np.int8))
+    with pytest.raises(ValueError, match="no checkpoint"):
+        collect(sc, ["back_flat"], 1, tmp_path / "x", driver=tmp_path / "missing", progress=False)
+    pouring = small_scenario(time_limit=1.0)
+    pouring.task = "pouring"
+    with pytest.raises(ValueError, match="exist for packing, not 'pouring'"):
+        collect(pouring, ["mass_60"], 1, tmp_path / "x", driver=ckpt, progress=False)

@@ -8,6 +8,11 @@ of workers. Each episode is written atomically by its worker; failed expert
 episodes go to ``failed/`` (out of the training set) unless ``keep_failed``.
 Re-running the same collection resumes: ids already present are skipped. With
 ``keep_failed`` every attempted episode is stored and counts as a demonstration.
+
+``driver=<checkpoint>`` collects DAgger data instead: the trained policy drives and the
+expert labels each tick (:class:`mulsa_drake.policies.ExpertLabelledPolicy`); every
+rollout is kept, failed or not (its labels say how the expert would have recovered).
+Pass a ``seed_offset`` away from the demonstrations' seeds and the evaluation's (100000+).
 """
 
 from __future__ import annotations
@@ -65,19 +70,33 @@ def scenario_for(base: Scenario, condition: str) -> Scenario:
 _LOOPS: dict = {}
 
 
-def _run_one(scenario_yaml: str, seed: int, out: str, keep_failed: bool) -> dict:
+def _run_one(scenario_yaml: str, seed: int, out: str, keep_failed: bool, driver: str | None = None) -> dict:
     from mulsa_drake.data.recorder import record_episode
     from mulsa_drake.episodes import expert_for, task_for
     from mulsa_drake.station import build_station
     from mulsa_drake.tasks.common import EpisodeLoop
 
-    loop = _LOOPS.get(scenario_yaml)
+    loop = _LOOPS.get((scenario_yaml, driver))
     if loop is None:
         sc = load_scenario(data=scenario_yaml)
         st = build_station(sc)
-        loop = _LOOPS[scenario_yaml] = EpisodeLoop(st, expert_for(st), task_for(sc))
+        if driver is None:
+            policy = expert_for(st)
+        else:
+            from mulsa_drake.policies import ExpertLabelledPolicy
+            from mulsa_drake.policy_system import FusionPolicySystem
+
+            from mulsa_drake.tasks.packing import ALIGN_NOISE
+
+            # The labeller takes any alignment the demonstrations would (within their targets'
+            # spread of the pocket's centre) and descends from there; farther off it aligns.
+            labeller = expert_for(st, align_noise=0.0, align_tolerance=ALIGN_NOISE + 0.001)
+            policy = ExpertLabelledPolicy(FusionPolicySystem(driver, st), labeller)
+        loop = _LOOPS[(scenario_yaml, driver)] = EpisodeLoop(st, policy, task_for(sc))
     sc = loop.station.scenario
-    rec = record_episode(sc, seed, loop=loop)
+    rec = record_episode(sc, seed, loop=loop, policy_name="expert" if driver is None else "dagger")
+    if driver is not None:
+        rec.attrs["driver"] = driver
     eid = episode_id(sc, seed)
     ds = Dataset.open(out)
     if rec.outcome.success or keep_failed:
@@ -91,8 +110,21 @@ def _run_one(scenario_yaml: str, seed: int, out: str, keep_failed: bool) -> dict
 # ------------------------------------------------------------------ parent side
 def collect(base: Scenario, conditions: list[str], demos_per_condition: int, out: str | Path, *,
             workers: int | None = None, keep_failed: bool = False, max_attempts_factor: int = 3,
-            progress: bool = True, seed_offset: int = 0) -> CollectionReport:
-    """Collects ``demos_per_condition`` successful expert demonstrations per condition."""
+            progress: bool = True, seed_offset: int = 0, driver: str | Path | None = None) -> CollectionReport:
+    """Collects ``demos_per_condition`` successful expert demonstrations per condition
+    (``driver``: that many expert-labelled rollouts of a checkpoint, see the module doc)."""
+    if driver is not None:
+        if base.task != "packing":
+            raise ValueError(f"expert-labelled rollouts (driver=) exist for packing, not {base.task!r}: "
+                             "the pouring expert's reaction lag and vision noise do not make a labeller")
+        from mulsa_drake.learning.checkpoint import read_meta
+        from mulsa_drake.policy_system import resolve_checkpoint_path
+
+        driver = resolve_checkpoint_path(driver)
+        task = (read_meta(driver).get("model_config") or {}).get("task")  # refuses a missing one
+        if task != base.task:
+            raise ValueError(f"driver checkpoint {driver!r} is a {task!r} policy, not {base.task!r}")
+        keep_failed = True
     if demos_per_condition < 1:
         raise ValueError(f"the number of demonstrations must be >= 1, got {demos_per_condition}")
     if not conditions:
@@ -130,7 +162,7 @@ def collect(base: Scenario, conditions: list[str], demos_per_condition: int, out
                     if not stored:
                         bad[c] += 1
                     continue
-                fut = pool.submit(_run_one, yaml_of[c], seed, str(ds.root), keep_failed)
+                fut = pool.submit(_run_one, yaml_of[c], seed, str(ds.root), keep_failed, driver)
                 pending[fut] = c
                 inflight += 1
 

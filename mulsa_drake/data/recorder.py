@@ -41,7 +41,12 @@ class EpisodeRecorder:
         self.tactile_times: list[float] = []
         self.tactile_image_times: list[float] = []
         self.ticks: dict[str, list] = {k: [] for k in (
-            "time", "joint_positions", "joint_velocities", "tcp_pose", "gripper", "action", "command")}
+            "time", "joint_positions", "joint_velocities", "tcp_pose", "gripper", "action", "executed",
+            "command")}
+        d = loop.diagram
+        # The label: a demonstrator's own action where it perturbs what it executes (DART).
+        self._label_port = d.GetOutputPort("policy.expert_action" if d.HasOutputPort("policy.expert_action")
+                                           else "policy.action")
         self.privileged: dict[str, list] = {}
         self.audio = AudioRecorder(st) if "microphone" in st.systems else None
 
@@ -92,7 +97,8 @@ class EpisodeRecorder:
         tk["joint_velocities"].append(np.array(d.GetOutputPort("panda.velocity_estimated").Eval(ctx)))
         tk["tcp_pose"].append(_pose7(d.GetOutputPort("panda.tcp_pose_measured").Eval(ctx)))
         tk["gripper"].append(np.array(d.GetOutputPort("panda_hand.state_measured").Eval(ctx)[:2]))
-        tk["action"].append(np.array(self.loop.diagram.GetOutputPort("policy.action").Eval(root)))
+        tk["action"].append(np.array(self._label_port.Eval(root)))
+        tk["executed"].append(np.array(self.loop.diagram.GetOutputPort("policy.action").Eval(root)))
         tk["command"].append(np.array(d.GetOutputPort("command.step").Eval(ctx)))
         for key, value in self.loop.task.measure(self.station, root).items():
             self.privileged.setdefault(key, []).append(np.asarray(value, dtype=np.float64))
@@ -119,6 +125,7 @@ class EpisodeRecorder:
         tk = self.ticks
         out["action.timestamp"] = np.asarray(tk["time"])
         out["action"] = np.asarray(tk["action"]).round().astype(np.int8)
+        out["action.executed"] = np.asarray(tk["executed"]).round().astype(np.int8)
         out["action.command"] = np.asarray(tk["command"], dtype=np.float64)
         out["observation.state.joint_positions"] = np.asarray(tk["joint_positions"])
         out["observation.state.joint_velocities"] = np.asarray(tk["joint_velocities"])

@@ -21,7 +21,10 @@ Layout (a folder; every part readable with plain ``zarr``)::
         observation.state.joint_velocities     (K, 7)
         observation.state.tcp_pose             (K, 7) xyz + quaternion wxyz, in W
         observation.state.gripper              (K, 2) finger openings
-        action                                 (K, d) int8 in {-1, 0, 1}
+        action                                 (K, d) int8 in {-1, 0, 1}: the label (the
+                                                 demonstrator's own action)
+        action.executed                        (K, d) int8: the action that ran (differs from
+                                                 the label on the expert's DART-perturbed ticks)
         action.command                         (K, d) the Cartesian step it became (m, rad)
         privileged.<name>                      (K, ...) task state for analysis (forces, depth, ...)
         attrs: task, condition, seed, success, reason, sim_time, rates, scenario (YAML),

@@ -271,6 +271,33 @@ def build_episode_cache(ep: Episode, window: WindowConfig, modalities: str,
     return cache
 
 
+def keyframe_mask(actions: np.ndarray, hold: int = 5, span: int = 3) -> np.ndarray:
+    """Ticks at and just after the demonstrator's decisions, (K,) bool.
+
+    A keyframe is a tick where some action axis changes value and then keeps the new value
+    for at least ``hold`` ticks (so a one-tick change, as the slide's load regulation makes,
+    is not one); the keyframe and the ``span`` - 1 ticks after it are marked. In packing the
+    first of these after the descent is the response to the bump (one tick of about 180), in
+    pouring the stop.
+    Everywhere else the action equals the previous tick's, which a policy can read off its
+    own motion in the observation history (the copycat shortcut of behaviour cloning with
+    histories; Wen et al., "Keyframe-Focused Visual Imitation Learning", ICML 2021).
+    """
+    a = np.asarray(actions)
+    if a.ndim != 2:
+        raise ValueError(f"actions must be (K, d), got shape {a.shape}")
+    if hold < 1 or span < 1:
+        raise ValueError(f"keyframe hold and span must be >= 1 tick, got hold={hold}, span={span}")
+    k = len(a)
+    mask = np.zeros(k, bool)
+    for t in range(1, k - hold + 1):
+        changed = a[t] != a[t - 1]
+        held = (a[t:t + hold] == a[t]).all(0)
+        if (changed & held).any():
+            mask[t:t + span] = True
+    return mask
+
+
 def dataset_hash(episodes: Sequence[Episode]) -> str:
     """Content digest of a list of episodes (ids, shapes, times, actions, sampled pixels)."""
     h = hashlib.sha256()
@@ -412,6 +439,14 @@ class WindowDataset(torch.utils.data.Dataset):
         for c in self.caches:
             counts += np.bincount(c.labels, minlength=self.num_classes)
         return counts
+
+    def keyframe_weights(self, weight: float, hold: int = 5, span: int = 3) -> list[np.ndarray]:
+        """Per-episode (K,) float32 loss weights: ``weight`` at keyframes
+        (:func:`keyframe_mask`), 1 elsewhere."""
+        if weight <= 0:
+            raise ValueError(f"keyframe weight must be > 0, got {weight}")
+        return [np.where(keyframe_mask(c.actions, hold, span), weight, 1.0).astype(np.float32)
+                for c in self.caches]
 
     def input_shapes(self) -> dict[str, tuple[int, ...]]:
         """Per-window input shape (N, C, H, W) for each modality."""

@@ -572,19 +572,27 @@ def class_weights_from_counts(counts, head: str = "joint", action_dims: int | No
 
 def policy_loss(out: PolicyOutput, labels: torch.Tensor, actions: torch.Tensor, *,
                 class_weights: torch.Tensor | None = None, pose: torch.Tensor | None = None,
-                aux_pose_weight: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
+                aux_pose_weight: float = 1.0, sample_weights: torch.Tensor | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor]:
     """(loss, number of windows whose full action was predicted correctly).
 
     Cross-entropy over the joint classes, or the mean over axes of per-axis cross-entropy
     (``per_dim``); plus ``aux_pose_weight`` * MSE of the pose head if present.
+    ``sample_weights`` (B,) weight each window's cross-entropy (weighted mean; None: all 1).
     """
+    def ce(logits, target, weight):
+        if sample_weights is None:
+            return F.cross_entropy(logits, target, weight=weight)
+        per = F.cross_entropy(logits, target, weight=weight, reduction="none")
+        w = sample_weights if weight is None else sample_weights * weight[target]
+        return (per * sample_weights).sum() / w.sum()
+
     if out.logits.dim() == 2:
-        loss = F.cross_entropy(out.logits, labels, weight=class_weights)
+        loss = ce(out.logits, labels, class_weights)
     else:
         d = out.logits.shape[1]
         tgt = actions + 1
-        losses = [F.cross_entropy(out.logits[:, i], tgt[:, i],
-                                  weight=None if class_weights is None else class_weights[i])
+        losses = [ce(out.logits[:, i], tgt[:, i], None if class_weights is None else class_weights[i])
                   for i in range(d)]
         loss = torch.stack(losses).mean()
     if out.pose is not None:

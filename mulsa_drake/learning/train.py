@@ -78,6 +78,10 @@ class TrainConfig:
         frame_sharing: frame-shared batches (each distinct frame encoded once per batch).
         chunk_len: run length of the frame-sharing sampler.
         aux_pose_weight: weight of the auxiliary pose MSE (if ``model.aux_pose_head``).
+        keyframe_weight: loss weight of the windows at the demonstrator's decisions
+            (:func:`~mulsa_drake.learning.dataset.keyframe_mask`: an action axis changes
+            and is held ``keyframe_hold`` ticks; that tick and ``keyframe_span`` - 1 after
+            it); 1 weights every window alike.
         grad_clip_norm: clip the global gradient norm (None: no clipping).
         progress: show a tqdm progress bar.
     """
@@ -101,6 +105,9 @@ class TrainConfig:
     frame_sharing: bool = True
     chunk_len: int = 16
     aux_pose_weight: float = 1.0
+    keyframe_weight: float = 1.0
+    keyframe_hold: int = 5
+    keyframe_span: int = 3
     grad_clip_norm: float | None = None
     progress: bool = True
 
@@ -109,11 +116,13 @@ class TrainConfig:
             raise ValueError(f"unknown task {self.task!r}; expected one of {TASKS}")
         if self.device not in DEVICES and not str(self.device).startswith("cuda:"):
             raise ValueError(f"unknown device {self.device!r}; expected one of {DEVICES}")
-        for name in ("epochs", "batch_size", "chunk_len"):
+        for name in ("epochs", "batch_size", "chunk_len", "keyframe_hold", "keyframe_span"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.lr <= 0:
             raise ValueError(f"lr must be positive, got {self.lr}")
+        if not self.keyframe_weight > 0:
+            raise ValueError(f"keyframe_weight must be > 0 (1: off), got {self.keyframe_weight}")
         if not 0 <= self.val_fraction < 1:
             raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
         if self.num_threads is not None and self.num_threads < 1:
@@ -155,6 +164,10 @@ _QUICK_WINDOW = dict(camera_resize_wh=(64, 48), camera_crop_wh=(64, 48),
                      tactile_resize_wh=(70, 52), tactile_crop_wh=(64, 48))
 _QUICK_MODEL = dict(feature_dim=64, mlp_hidden=(256, 256), lstm_hidden=64)
 _QUICK_TRAIN = dict(epochs=8, lr=3e-4, early_stopping_patience=4)
+
+
+_FIELD_DEFAULTS = {f.name: f.default for f in dataclasses.fields(TrainConfig)
+                   if f.default is not dataclasses.MISSING}
 
 
 def make_train_config(method: str = "mulsa", modalities: str = "vat", *, quick: bool = False,
@@ -372,10 +385,11 @@ def _train(config: TrainConfig, data, out: Path, resume: bool, overwrite: bool,
                              f"checkpoint's {meta.get('dataset_hash')}")
         stored = meta.get("train_config") or {}
         for k, v in tcfg_dict.items():
-            if k not in _RESUME_MUTABLE and stored.get(k) != json_round_trip(v):
+            # A field added after the checkpoint was written has its default there.
+            have = stored[k] if k in stored else json_round_trip(_FIELD_DEFAULTS.get(k))
+            if k not in _RESUME_MUTABLE and have != json_round_trip(v):
                 raise ValueError(f"cannot resume: training config field {k!r} is "
-                                 f"{json_round_trip(v)!r} but the checkpoint has "
-                                 f"{stored.get(k)!r}")
+                                 f"{json_round_trip(v)!r} but the checkpoint has {have!r}")
     stats = train_ds.normalization_stats()
     torch.manual_seed(config.seed)
     model = build_model(mcfg)
@@ -386,6 +400,9 @@ def _train(config: TrainConfig, data, out: Path, resume: bool, overwrite: bool,
     if config.class_weighting:
         cw = class_weights_from_counts(train_ds.class_counts(), mcfg.head, mcfg.action_dims)
         cw = cw.to(device)
+    kf = None
+    if config.keyframe_weight != 1.0:
+        kf = train_ds.keyframe_weights(config.keyframe_weight, config.keyframe_hold, config.keyframe_span)
     sampler_len = -(-len(train_ds) // config.batch_size)
     total_steps = config.epochs * sampler_len
     state: dict[str, Any] = dict(epoch=0, step=0, best_metric=-1.0, best_epoch=0,
@@ -423,8 +440,13 @@ def _train(config: TrainConfig, data, out: Path, resume: bool, overwrite: bool,
             for g in opt.param_groups:
                 g["lr"] = lr
             out_b = model(b.inputs if config.frame_sharing else b.dense())
+            sw = None
+            if kf is not None:
+                sw = torch.from_numpy(np.array([kf[e][k] for e, k in zip(b.episode_index.tolist(),
+                                                                          b.tick_index.tolist())]))
+                sw = sw.to(device)
             loss, c = policy_loss(out_b, b.labels, b.actions, class_weights=cw, pose=b.pose,
-                                  aux_pose_weight=config.aux_pose_weight)
+                                  aux_pose_weight=config.aux_pose_weight, sample_weights=sw)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             if config.grad_clip_norm:

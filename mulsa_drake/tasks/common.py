@@ -83,7 +83,9 @@ class Outcome:
 
 def connect_policy(station, policy: LeafSystem, add_systems=None):
     """Closed-loop diagram: station + a policy whose input ports are named like
-    station outputs and whose ``action`` output drives the station's ``action``.
+    station outputs and whose ``action`` output drives the station's ``action``
+    (exported as ``policy.action``; a policy's ``expert_action``, the demonstration label,
+    as ``policy.expert_action``).
 
     ``add_systems(builder, station_system)``, if given, may add observers fed by the
     station (e.g. mulsa_drake.sensor_panels) before the diagram is built."""
@@ -99,6 +101,8 @@ def connect_policy(station, policy: LeafSystem, add_systems=None):
     for i in range(st.num_output_ports()):
         builder.ExportOutput(st.get_output_port(i), st.get_output_port(i).get_name())
     builder.ExportOutput(pol.GetOutputPort("action"), "policy.action")
+    if policy.HasOutputPort("expert_action"):  # a demonstrator's label (DART: may differ from action)
+        builder.ExportOutput(pol.GetOutputPort("expert_action"), "policy.expert_action")
     diagram = builder.Build()
     diagram.set_name("closed_loop")
     return diagram

@@ -263,6 +263,7 @@ EXPERT_RESPONSE = {
 _SHIFT = {"avoid_back": (1, 0), "avoid_front": (-1, 0), "avoid_right": (0, -1), "avoid_front_right": (-1, -1)}
 
 ALIGN, DESCEND, BACK_OFF, SHIFT, INSERT, SLIDE = range(6)
+_WRONG_WAYS = ((1, 0), (-1, 0), (0, 1), (0, -1))  # lateral directions of a perturbed response
 ALIGN_NOISE = 0.008  # m: the expert's alignment-target variation on the printed bases
 REAL_ALIGN_NOISE = 0.0008  # m: in the real-object box
 
@@ -300,15 +301,24 @@ class ScriptedPackingPolicy(LeafSystem):
     replaced by a random one during alignment and insertion. The wide alignment
     variation puts the contact at many places in the camera's view, so a policy must
     take the response from touch and sound rather than from where the object is seen.
+    With probability ``response_noise_prob`` per contact the first
+    ``response_noise_ticks`` ticks of the response go a wrong lateral way (one of the
+    four directions, not the response's), then the response goes on: the recovery a
+    policy needs when it starts the wrong way. As in DART (Laskey et al., CoRL 2017), the
+    perturbed action is executed (``action``) and the expert's own is the label
+    (``expert_action``, what the recorder stores), so a policy learns to correct, not to
+    copy the perturbation or its own motion.
 
     Inputs ``panda.tcp_pose_measured``, ``object.force_W`` (and
-    ``plant.contact_results`` for ``by_contact``); output ``action`` (3).
-    State: abstract memory (phase, counters, target, RNG) and the action.
+    ``plant.contact_results`` for ``by_contact``); outputs ``action`` (3, executed) and
+    ``expert_action`` (3, the label). State: abstract memory (phase, counters, target,
+    RNG), the executed action and the label.
     """
 
     def __init__(self, scene: PackingScene, *, response: str | None = None, react: bool = True,
                  rate_hz: float = 10.0, step: float = 5e-4, contact_threshold: float = 2.0,
                  shift: float | None = None, align_noise: float | None = None, noise_prob: float = 0.05,
+                 response_noise_prob: float = 0.3, response_noise_ticks: int = 3,
                  align_tolerance: float = 0.001,
                  approach_clearance: float = 0.008, slide_load: tuple[float, float] = (1.0, 5.0),
                  release_ticks: int = 3, max_slide: float = 0.040, scene_graph=None, plant=None):
@@ -338,6 +348,12 @@ class ScriptedPackingPolicy(LeafSystem):
         self._align_noise = float(align_noise)
         self._align_tolerance = float(align_tolerance)
         self._noise_prob = noise_prob
+        if not 0.0 <= response_noise_prob <= 1.0:
+            raise ValueError(f"response_noise_prob must be in [0, 1], got {response_noise_prob}")
+        if response_noise_ticks < 1:
+            raise ValueError(f"response_noise_ticks must be >= 1, got {response_noise_ticks}")
+        self._response_noise_prob = float(response_noise_prob)
+        self._response_noise_ticks = int(response_noise_ticks)
         self._approach_clearance = approach_clearance
         self._base_code = base_code(scene.base_name)
         self._p_target = pocket_centre_W(scene)
@@ -352,13 +368,16 @@ class ScriptedPackingPolicy(LeafSystem):
             self.DeclareAbstractInputPort("plant.contact_results", AbstractValue.Make(ContactResults()))
         self._mem = self.DeclareAbstractState(AbstractValue.Make(self._initial_memory(0)))
         self._action = self.DeclareDiscreteState(3)
+        self._label = self.DeclareDiscreteState(3)
         self.DeclarePeriodicUnrestrictedUpdateEvent(1.0 / rate_hz, 0.0, self._update)
         self.DeclareStateOutputPort("action", self._action)
+        self.DeclareStateOutputPort("expert_action", self._label)
 
     def _initial_memory(self, seed: int) -> dict:
         rng = np.random.default_rng([seed, 2, self._base_code])
         return {
             "phase": ALIGN, "count": 0, "shift_dir": (0, 0), "avoided": (), "slid": 0,
+            "wrong_dir": (0, 0), "wrong_left": 0,
             "target_xy": self._p_target[:2] + rng.uniform(-self._align_noise, self._align_noise, 2),
             "rng": rng.bit_generator.state,
         }
@@ -366,6 +385,7 @@ class ScriptedPackingPolicy(LeafSystem):
     def reset(self, context, seed: int) -> None:
         context.get_mutable_abstract_state(int(self._mem)).set_value(self._initial_memory(seed))
         context.get_mutable_discrete_state(self._action).SetFromVector(np.zeros(3))
+        context.get_mutable_discrete_state(self._label).SetFromVector(np.zeros(3))
 
     def _touched_hard(self, context) -> str | None:
         """Name of a hard object the held object touches now (by_contact only)."""
@@ -403,12 +423,20 @@ class ScriptedPackingPolicy(LeafSystem):
             if not a[:2].any():
                 phase = DESCEND
         contact = self._react and load > self._threshold
+        if phase == ALIGN and contact:
+            # Only when another policy drives and the expert labels (DAgger): the expert
+            # itself stays above the pocket until aligned.
+            phase = DESCEND
         sliding = self.response in _SHIFT
         resume = phase == INSERT and contact and (
             self.response == "by_contact" or (sliding and mem["slid"] < self._max_slide_ticks))
         if phase == DESCEND or resume:
             a[:] = [0, 0, -1]
             if contact:
+                if (self.response != "by_contact" and self._response_noise_prob > 0
+                        and rng.random() < self._response_noise_prob):
+                    mem["wrong_left"] = self._response_noise_ticks
+                    mem["wrong_dir"] = _WRONG_WAYS[int(rng.integers(len(_WRONG_WAYS)))]
                 kind, direction = self._contact_response(context, mem)
                 if kind == "push":
                     phase = INSERT
@@ -437,12 +465,20 @@ class ScriptedPackingPolicy(LeafSystem):
                 phase = INSERT
         elif phase == INSERT:
             a[:] = [0, 0, -1]
-        if phase in (ALIGN, INSERT) and rng.random() < self._noise_prob:
-            a[:2] = rng.integers(-1, 2, size=2)
+        executed = a.copy()
+        if mem["wrong_left"] > 0:
+            wrong = mem["wrong_dir"]
+            if tuple(int(v) for v in a[:2]) == wrong:  # drawn before the response was known
+                wrong = (-wrong[0], -wrong[1])
+            executed[:2] = wrong
+            mem["wrong_left"] -= 1
+        elif phase in (ALIGN, INSERT) and rng.random() < self._noise_prob:
+            executed[:2] = rng.integers(-1, 2, size=2)
         mem["phase"] = phase
         mem["rng"] = rng.bit_generator.state
         state.get_mutable_abstract_state(int(self._mem)).set_value(mem)
-        state.get_mutable_discrete_state(self._action).SetFromVector(a)
+        state.get_mutable_discrete_state(self._action).SetFromVector(executed)
+        state.get_mutable_discrete_state(self._label).SetFromVector(a)
 
 
 def _hard_geometries(plant, scene_graph, scene: PackingScene):
