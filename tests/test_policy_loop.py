@@ -262,6 +262,8 @@ def test_expert_labelled_rollout_runs_the_policy_and_labels_with_the_expert(ckpt
     np.testing.assert_array_equal(g["action.executed"][...], np.array(driven).round().astype(np.int8))
     with pytest.raises(ValueError, match="no checkpoint"):
         collect(sc, ["back_flat"], 1, tmp_path / "x", driver=tmp_path / "missing", progress=False)
+    with pytest.raises(ValueError, match="printed bases .*, not 'real_objects'"):
+        collect(sc, ["real_objects"], 1, tmp_path / "x", driver=ckpt, progress=False)
     pouring = small_scenario(time_limit=1.0)
     pouring.task = "pouring"
     with pytest.raises(ValueError, match="exist for packing, not 'pouring'"):

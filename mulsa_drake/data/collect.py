@@ -85,7 +85,6 @@ def _run_one(scenario_yaml: str, seed: int, out: str, keep_failed: bool, driver:
         else:
             from mulsa_drake.policies import ExpertLabelledPolicy
             from mulsa_drake.policy_system import FusionPolicySystem
-
             from mulsa_drake.tasks.packing import ALIGN_NOISE
 
             # The labeller takes any alignment the demonstrations would (within their targets'
@@ -117,6 +116,12 @@ def collect(base: Scenario, conditions: list[str], demos_per_condition: int, out
         if base.task != "packing":
             raise ValueError(f"expert-labelled rollouts (driver=) exist for packing, not {base.task!r}: "
                              "the pouring expert's reaction lag and vision noise do not make a labeller")
+        from mulsa_drake.geometry import PRINTED_BASES
+
+        bad = [c for c in conditions if c not in PRINTED_BASES]
+        if bad:
+            raise ValueError(f"expert-labelled rollouts (driver=) exist for the printed bases "
+                             f"{', '.join(PRINTED_BASES)}, not {bad[0]!r}")
         from mulsa_drake.learning.checkpoint import read_meta
         from mulsa_drake.policy_system import resolve_checkpoint_path
 
