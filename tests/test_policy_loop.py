@@ -7,7 +7,6 @@ import sys
 import numpy as np
 import pytest
 import torch
-from pydrake.systems.framework import DiagramBuilder
 
 from mulsa_drake.config import dump_scenario
 from mulsa_drake.data.recorder import EpisodeRecorder, episode_attrs
@@ -20,7 +19,7 @@ from mulsa_drake.learning.checkpoint import load_checkpoint, save_checkpoint
 from mulsa_drake.learning.dataset import WindowDataset
 from mulsa_drake.learning.models import build_model
 from mulsa_drake.learning.testing import tiny_model_config, tiny_window
-from mulsa_drake.policies import ActionSequencePolicy
+from mulsa_drake.policies import ActionSequencePolicy, ExpertLabelledPolicy
 from mulsa_drake.policy_system import FusionPolicySystem
 from mulsa_drake.station import build_station
 from mulsa_drake.tasks.common import EpisodeLoop
@@ -100,28 +99,13 @@ def test_audio_touch_checkpoint_aligns_with_the_scripted_rule(tmp_path):
         FusionPolicySystem(tmp_path / "po", st)
 
 
-def _shadow(expert, fusion):
-    """Expert drives the station; the fusion policy runs alongside on the same inputs."""
-    b = DiagramBuilder()
-    e, f = b.AddNamedSystem("expert", expert), b.AddNamedSystem("fusion", fusion)
-    exported = {}
-    for s in (e, f):
-        for i in range(s.num_input_ports()):
-            port = s.get_input_port(i)
-            if port.get_name() in exported:
-                b.ConnectInput(exported[port.get_name()], port)
-            else:
-                exported[port.get_name()] = b.ExportInput(port, port.get_name())
-    b.ExportOutput(e.GetOutputPort("action"), "action")
-    return b.Build()
-
-
 def test_live_logits_match_the_training_loader(ckpt, tmp_path):
     sc = small_scenario("back_flat", time_limit=1.5)
     st = build_station(sc)
     ck = load_checkpoint(ckpt / "best")
     fusion = FusionPolicySystem(ck, st)
-    loop = EpisodeLoop(st, _shadow(expert_for(st), fusion), task_for(sc))
+    # The expert drives; the fusion policy runs alongside on the same inputs.
+    loop = EpisodeLoop(st, ExpertLabelledPolicy(expert_for(st), fusion), task_for(sc))
     rec = EpisodeRecorder(loop)
     live = {}
 
@@ -228,7 +212,6 @@ def test_wilson_interval():
 def test_expert_labelled_rollout_runs_the_policy_and_labels_with_the_expert(ckpt, tmp_path):
     """DAgger data: the trained policy drives, the expert labels every tick."""
     from mulsa_drake.data.collect import collect
-    from mulsa_drake.policies import ExpertLabelledPolicy
 
     sc = small_scenario("back_flat", time_limit=1.0)
     st = build_station(sc)
