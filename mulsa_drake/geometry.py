@@ -74,9 +74,17 @@ BASE_RIM_HEIGHT = 0.090  # rim height above the table (z of frame B in W); floor
 BASE_POSITION_W = (0.50, 0.0)  # (x, y) of B in W
 
 BUMP_DEPTH = 0.025  # flat bumps: top face this far below the rim
+# The flat shelves' inner edges lie this far from the pocket centre towards their own side
+# (back shelf: x > FLAT_SHELF_EDGE; left shelf: y > FLAT_SHELF_EDGE). A peg aligned within
+# the expert's spread (tasks.packing.ALIGN_NOISE, smaller) lands with its axis off the shelf,
+# so the shelf carries a crescent of the tip and its support acts off the peg's axis: towards
+# +y_W on the left shelf, a moment the two pads share unequally (what touch tells apart). With
+# the edge through the centre a peg aligned over the left shelf was supported nearly on its
+# axis and felt like one on the back shelf.
+FLAT_SHELF_EDGE = 0.005
 INSERTION_DEPTH = 0.055  # success: peg tip at least this far below the rim
 RESPONSE_SHIFT = 0.025  # lateral shift that clears a bump
-CORNER_BLOCK_FROM = -0.020  # flat bases: a block fills x, y < this (front-right corner)
+CORNER_BLOCK_FROM = -0.016  # flat bases: a block fills x, y < this (front-right corner)
 # 45 deg slope: z = -(SLOPE_OFFSET + x) in B (for x between its ends)
 SLOPE_OFFSET = 0.035
 SLOPE_X_HIGH = -0.015  # slope starts here (flat top for x below)
@@ -148,9 +156,11 @@ def bump_boxes(base: str) -> list[Box]:
     c = CORNER_BLOCK_FROM
     corner = _span_box("corner_block", -h, c, -h, c, -d, -BUMP_DEPTH, color=bump_color)
     if base == "back_flat":
-        return [_span_box("bump_back", 0.0, h, -h, h, -d, -BUMP_DEPTH, color=bump_color), corner]
+        return [_span_box("bump_back", FLAT_SHELF_EDGE, h, -h, h, -d, -BUMP_DEPTH, color=bump_color),
+                corner]
     if base == "left_flat":
-        return [_span_box("bump_left", -h, h, 0.0, h, -d, -BUMP_DEPTH, color=bump_color), corner]
+        return [_span_box("bump_left", -h, h, FLAT_SHELF_EDGE, h, -d, -BUMP_DEPTH, color=bump_color),
+                corner]
     top_flat = -(SLOPE_OFFSET + SLOPE_X_HIGH)  # -0.020
     if base == "hard_slanted":
         return [

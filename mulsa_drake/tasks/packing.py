@@ -264,7 +264,8 @@ _SHIFT = {"avoid_back": (1, 0), "avoid_front": (-1, 0), "avoid_right": (0, -1), 
 
 ALIGN, DESCEND, BACK_OFF, SHIFT, INSERT, SLIDE = range(6)
 _WRONG_WAYS = ((1, 0), (-1, 0), (0, 1), (0, -1))  # lateral directions of a perturbed response
-ALIGN_NOISE = 0.008  # m: the expert's alignment-target variation on the printed bases
+ALIGN_NOISE = 0.004  # m: the expert's alignment-target variation on the printed bases
+# (below geometry.FLAT_SHELF_EDGE, so a flat shelf always carries an off-axis crescent)
 REAL_ALIGN_NOISE = 0.0008  # m: in the real-object box
 
 
@@ -295,7 +296,7 @@ class ScriptedPackingPolicy(LeafSystem):
     contact entirely (the blind straight-down policy).
 
     DART-style variation (seeded): the alignment target is perturbed by up to
-    ``align_noise`` (m, per axis; default 8 mm on the printed bases, whose bump spans
+    ``align_noise`` (m, per axis; default 4 mm on the printed bases, whose bump spans
     the pocket so every response works from such offsets, and 0.8 mm in the cluttered
     real-object box) and with probability ``noise_prob`` a tick's x/y action is
     replaced by a random one during alignment and insertion. The wide alignment
