@@ -324,7 +324,9 @@ TRAIN_SEEDS = (0, 1, 2)
 TEST_SEEDS = tuple(range(100, 110))
 FLAT_BASES = ("back_flat", "left_flat")
 AFTER_HIT = 9  # samples (0.3 s) after the load first exceeded 2 N; features over 0.1-0.3 s
-FLAT_XY_RANGE = 0.002  # start offset +-2 mm (the expert aligns to +-0.8 mm, plus DART noise)
+# Start offset: the expert's alignment spread plus its 1 mm dead band, so the axis lands 0-10 mm
+# off the shelf's edge (geometry.FLAT_SHELF_EDGE), as in the demonstrations.
+FLAT_XY_RANGE = packing.ALIGN_NOISE + 0.001
 
 
 @pytest.fixture(scope="module")
@@ -351,7 +353,8 @@ def test_back_and_left_flat_are_told_apart_by_touch(flat_pushes, source):
     more of the support (a moment about x_W carried as a difference of the two pads' shear);
     the back shelf's offset is along x_W, which both pads share. A nearest-centroid classifier
     on the load-share asymmetry, fitted on 3 seeds per base, labels all 10 test seeds of each
-    base, from ``marker_displacement`` and, independently, from the tactile images."""
+    base, from ``marker_displacement`` and, independently, from the tactile images, with the
+    peg landing anywhere in the expert's alignment spread."""
     feats = _flat_features(flat_pushes, source)
     centre = {b: np.mean([feats[(b, s)] for s in TRAIN_SEEDS]) for b in FLAT_BASES}
     table = {b: [round(feats[(b, s)], 3) for s in TEST_SEEDS] for b in FLAT_BASES}

@@ -7,11 +7,11 @@ import torch
 from mulsa_drake.learning.dataset import SharedFrames, WindowDataset
 from mulsa_drake.learning.models import (
     ModelConfig,
+    PolicyOutput,
     aggregate_attention_per_modality,
     build_model,
     class_weights_from_counts,
     count_parameters,
-    PolicyOutput,
     policy_loss,
 )
 from mulsa_drake.learning.testing import tiny_episodes, tiny_model_config, tiny_window
