@@ -326,7 +326,7 @@ FLAT_BASES = ("back_flat", "left_flat")
 AFTER_HIT = 9  # samples (0.3 s) after the load first exceeded 2 N; features over 0.1-0.3 s
 # Start offset: the expert's alignment spread plus its 1 mm dead band, so the axis lands 0-10 mm
 # off the shelf's edge (geometry.FLAT_SHELF_EDGE), as in the demonstrations.
-FLAT_XY_RANGE = packing.ALIGN_NOISE + 0.001
+FLAT_XY_RANGE = packing.ALIGN_NOISE + packing.ALIGN_TOLERANCE
 
 
 @pytest.fixture(scope="module")

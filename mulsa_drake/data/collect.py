@@ -85,11 +85,11 @@ def _run_one(scenario_yaml: str, seed: int, out: str, keep_failed: bool, driver:
         else:
             from mulsa_drake.policies import ExpertLabelledPolicy
             from mulsa_drake.policy_system import FusionPolicySystem
-            from mulsa_drake.tasks.packing import ALIGN_NOISE
+            from mulsa_drake.tasks.packing import ALIGN_NOISE, ALIGN_TOLERANCE
 
             # The labeller takes any alignment the demonstrations would (within their targets'
             # spread of the pocket's centre) and descends from there; farther off it aligns.
-            labeller = expert_for(st, align_noise=0.0, align_tolerance=ALIGN_NOISE + 0.001)
+            labeller = expert_for(st, align_noise=0.0, align_tolerance=ALIGN_NOISE + ALIGN_TOLERANCE)
             policy = ExpertLabelledPolicy(FusionPolicySystem(driver, st), labeller)
         loop = _LOOPS[(scenario_yaml, driver)] = EpisodeLoop(st, policy, task_for(sc))
     sc = loop.station.scenario

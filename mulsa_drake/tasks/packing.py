@@ -267,6 +267,7 @@ _WRONG_WAYS = ((1, 0), (-1, 0), (0, 1), (0, -1))  # lateral directions of a pert
 ALIGN_NOISE = 0.004  # m: the expert's alignment-target variation on the printed bases
 # (below geometry.FLAT_SHELF_EDGE, so a flat shelf always carries an off-axis crescent)
 REAL_ALIGN_NOISE = 0.0008  # m: in the real-object box
+ALIGN_TOLERANCE = 0.001  # m per axis: the expert's alignment dead band
 
 
 class ScriptedPackingPolicy(LeafSystem):
@@ -320,7 +321,7 @@ class ScriptedPackingPolicy(LeafSystem):
                  rate_hz: float = 10.0, step: float = 5e-4, contact_threshold: float = 2.0,
                  shift: float | None = None, align_noise: float | None = None, noise_prob: float = 0.05,
                  response_noise_prob: float = 0.3, response_noise_ticks: int = 3,
-                 align_tolerance: float = 0.001,
+                 align_tolerance: float = ALIGN_TOLERANCE,
                  approach_clearance: float = 0.008, slide_load: tuple[float, float] = (1.0, 5.0),
                  release_ticks: int = 3, max_slide: float = 0.040, scene_graph=None, plant=None):
         super().__init__()
