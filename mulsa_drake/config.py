@@ -38,6 +38,12 @@ class PlantParams:
     time_step: float = 0.002  # s; the arm's joint PD runs at this rate (500 Hz)
     contact_model: str = "hydroelastic_with_fallback"
     discrete_contact_approximation: str = "sap"
+    # False: the plant's output ports (contact_results, which the GelSight sensors and the
+    # microphone read) are computed from the current state. Drake's default (True) reports
+    # the last step's results, so at t = 0 there are none: the first tactile frame showed no
+    # grasp, and the policies' tactile input (each frame minus the episode's first) carried
+    # the whole grasp imprint instead of the change since the start. Costs ~1 % here.
+    use_sampled_output_ports: bool = False
 
     def validate(self) -> None:
         _check_positive("plant.time_step", self.time_step)

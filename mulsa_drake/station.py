@@ -199,6 +199,7 @@ def build_station(scenario: Scenario, *, meshcat: Meshcat | None = None,
             time_step=scenario.plant.time_step,
             contact_model=scenario.plant.contact_model,
             discrete_contact_approximation=scenario.plant.discrete_contact_approximation,
+            use_sampled_output_ports=scenario.plant.use_sampled_output_ports,
         ),
         builder,
     )

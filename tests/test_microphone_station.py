@@ -73,10 +73,17 @@ def _scenario(base: str = "hard_slanted", noise_floor: float | None = None, **pa
 
 
 class _Probe:
-    """Observer: which base geometries the peg touches and the scene's force on the peg."""
+    """Observer: which base geometries the peg touches and the scene's force on the peg.
+
+    An observer reads after the instant's events, i.e. after the plant's step from t. With
+    sampled output ports its contact results are those of that step; with unsampled ones
+    (the station's default) they are computed from the state the step produced, the start of
+    the next step: the probe labels them t + time_step."""
 
     def __init__(self, station):
         self.station = station
+        plant_params = station.scenario.plant
+        self._label_shift = 0.0 if plant_params.use_sampled_output_ports else plant_params.time_step
         plant, insp = station.plant, station.scene_graph.model_inspector()
         self._body = {gid.get_value(): int(plant.GetBodyFromFrameId(insp.GetFrameId(gid)).index())
                       for gid in insp.GetAllGeometryIds()}
@@ -96,7 +103,7 @@ class _Probe:
             m, n = s.id_M().get_value(), s.id_N().get_value()
             if {self._body[m], self._body[n]} == {self._peg, self._base}:
                 names.add(self._name[m if self._body[m] == self._base else n])
-        t = root_context.get_time()
+        t = root_context.get_time() + self._label_shift
         self.times.append(t)
         self.touched.append(frozenset(names))
         self.forces.append(d.GetOutputPort("object.force_W").Eval(sctx).copy())
