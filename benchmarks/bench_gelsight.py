@@ -104,7 +104,7 @@ def _stage_stats(sensor, sctx, reps):
     return {k: statistics.median(v) * 1e3 for k, v in per.items()}, min(per["total"]) * 1e3
 
 
-def _station_scenario(base: str, gelsight: bool):
+def _station_scenario(base: str, gelsight: bool, gel_shear: bool = False):
     from mulsa_drake.config import Scenario
 
     sc = Scenario()
@@ -112,6 +112,7 @@ def _station_scenario(base: str, gelsight: bool):
     sc.camera.enabled = False
     sc.microphone.enabled = False
     sc.gelsight.enabled = gelsight
+    sc.robot.gel_shear.enabled = gel_shear
     return sc.validate()
 
 
@@ -181,15 +182,16 @@ def _read_every_sample(loop, station, acc):
     loop.simulator.set_monitor(monitor)
 
 
-def station_episode(base, seed, gelsight, read=False):
+def station_episode(base, seed, gelsight, read=False, gel_shear=False):
     """One scripted-expert episode: (outcome, wall s, CPU s, sensor CPU s, pad-frames).
     `read`: every sample's image, pressure map and markers are read (see _read_every_sample);
-    otherwise nothing reads the tactile outputs (the expert does not)."""
+    otherwise nothing reads the tactile outputs (the expert does not). `gel_shear`: the gels'
+    shear compliance on (robot.gel_shear)."""
     from mulsa_drake.episodes import expert_for, task_for
     from mulsa_drake.station import build_station
     from mulsa_drake.tasks.common import EpisodeLoop
 
-    sc = _station_scenario(base, gelsight)
+    sc = _station_scenario(base, gelsight, gel_shear)
     st = build_station(sc)
     acc = _timed_sensors(st)
     loop = EpisodeLoop(st, expert_for(st), task_for(sc))
@@ -208,12 +210,13 @@ def station_rtf_table(base, seed, reps):
     print("| run | GelSight | outcome | sim s | wall s | RTF | CPU s | RTF (CPU) | pad-frames "
           "| sensor CPU s | sensor ms per pad-frame |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
-    modes = {"off": (False, False), "30 Hz, not read": (True, False),
-             "30 Hz, every sample read": (True, True)}
+    modes = {"off": (False, False, False), "30 Hz, not read": (True, False, False),
+             "30 Hz, every sample read": (True, True, False),
+             "30 Hz, not read, gel shear on": (True, False, True)}
     best = {(m, k): 0.0 for m in modes for k in ("wall", "cpu")}
     for rep in range(reps):
-        for mode, (on, read) in modes.items():
-            out, wall, cpu, sens, n = station_episode(base, seed, on, read)
+        for mode, (on, read, shear) in modes.items():
+            out, wall, cpu, sens, n = station_episode(base, seed, on, read, shear)
             rtf, rtf_cpu = out.sim_time / wall, out.sim_time / cpu
             best[(mode, "wall")] = max(best[(mode, "wall")], rtf)
             best[(mode, "cpu")] = max(best[(mode, "cpu")], rtf_cpu)

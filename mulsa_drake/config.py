@@ -54,6 +54,36 @@ class PlantParams:
             )
 
 
+def _gel_shear_default(i: int) -> float:
+    from mulsa_drake.sensors.gel_shear import gel_shear_stiffness
+
+    return gel_shear_stiffness(GelSightConfig().shear_modulus_pa, g.GEL_THICKNESS, g.GEL_LENGTH,
+                               g.GEL_WIDTH)[i]
+
+
+@dataclass
+class GelShearParams:
+    """The gels' shear compliance (mulsa_drake.sensors.gel_shear), off by default.
+
+    Off, each pad's hydroelastic gel compresses but its surface moves with the finger, so a
+    held object turns in the grasp only by creep or slip. On, each pad's contact geometry sits
+    on its own body that shears along the pad plane and twists about its normal on springs of
+    the elastomer's stiffness, G A / H and G J / H over the pad (G = E / (2 (1 + nu)) of the
+    GelSight config's defaults, H = 3 mm; sensors.gel_shear.gel_shear_stiffness). Three
+    bodies per pad, their masses numerical (gravity off for them); the plant step must
+    resolve their modes (checked)."""
+
+    enabled: bool = False
+    shear_stiffness: float = field(default_factory=lambda: _gel_shear_default(0))  # N/m (1.46e4)
+    twist_stiffness: float = field(default_factory=lambda: _gel_shear_default(1))  # N m/rad (1.09)
+    damping_time: float = 0.005  # s; damping = damping_time x stiffness
+    link_mass: float = 0.03  # kg, each of the three bodies of a pad's chain
+
+    def validate(self) -> None:
+        for name in ("shear_stiffness", "twist_stiffness", "damping_time", "link_mass"):
+            _check_positive(f"robot.gel_shear.{name}", getattr(self, name))
+
+
 @dataclass
 class RobotParams:
     """Panda arm, hand and their low-level control."""
@@ -69,6 +99,7 @@ class RobotParams:
     # joint PD's compliance). See docs/gelsight.md, 'In the packing station'.
     tcp_stiffness: list[float] = field(default_factory=lambda: [0.0] * 6)
     grip_force: float = 20.0  # N, normal force of each finger on the held object
+    gel_shear: GelShearParams = field(default_factory=GelShearParams)
     # Differential IK.
     diff_ik_rate_hz: float = 200.0
     max_tcp_speed: float = 0.10  # m/s clamp on the commanded TCP translational speed
@@ -82,6 +113,7 @@ class RobotParams:
         if len(self.tcp_stiffness) != 6 or any(not (k >= 0 and math.isfinite(k)) for k in self.tcp_stiffness):
             raise ConfigError(f"robot.tcp_stiffness needs 6 non-negative values, got {self.tcp_stiffness}")
         _check_positive("robot.grip_force", self.grip_force)
+        self.gel_shear.validate()
         if self.grip_force > 70.0:
             raise ConfigError(f"robot.grip_force={self.grip_force} N exceeds the Panda hand's continuous 70 N")
         _check_positive("robot.diff_ik_rate_hz", self.diff_ik_rate_hz)

@@ -88,6 +88,7 @@ from mulsa_drake.control.cartesian import ActionSpace, CartesianDisplacementComm
 from mulsa_drake.control.gripper import GripperForceController
 from mulsa_drake.paths import add_model_packages, model_url
 from mulsa_drake.sensors.camera import add_rgb_camera
+from mulsa_drake.sensors.gel_shear import AddGelShearCompliance
 from mulsa_drake.sensors.gelsight import AddGelSightSensor
 from mulsa_drake.sensors.gelsight_render import config_replace
 from mulsa_drake.sensors.microphone import AddContactMicrophone
@@ -128,6 +129,8 @@ class Station:
     meshcat: Meshcat | None = None
     visualizer: MeshcatVisualizer | None = None
     systems: dict = field(default_factory=dict)
+    # side -> sensors.gel_shear.GelShear when robot.gel_shear is enabled
+    gel_shear: dict = field(default_factory=dict)
 
     @property
     def action_space(self) -> ActionSpace:
@@ -207,6 +210,16 @@ def build_station(scenario: Scenario, *, meshcat: Meshcat | None = None,
     add_model_packages(parser.package_map())
     arm, hand = _add_panda(plant, parser, scenario.robot.use_drake_models_meshes)
     scene = task.add_scene(plant, parser, scenario)
+    gel_shear = {}
+    if scenario.robot.gel_shear.enabled:
+        gs = scenario.robot.gel_shear
+        for side in ("left", "right"):
+            finger = plant.GetBodyByName(f"panda_{side}finger", hand)
+            pad = _pad_geometry(plant, scene_graph, finger, "gelsight_pad")
+            gel_shear[side] = AddGelShearCompliance(
+                plant, scene_graph, pad, plant.GetFrameByName(f"gelsight_{side}", hand),
+                shear_stiffness=gs.shear_stiffness, twist_stiffness=gs.twist_stiffness,
+                damping_time=gs.damping_time, link_mass=gs.link_mass, name=f"gelsight_{side}_gel")
     for i in range(7):
         plant.get_mutable_joint_actuator(
             plant.GetJointActuatorByName(f"panda_motor{i + 1}", arm).index()
@@ -216,7 +229,8 @@ def build_station(scenario: Scenario, *, meshcat: Meshcat | None = None,
     plant.Finalize()
 
     # Arm: action -> goal pose -> diff IK -> joint PD (+ gravity feed-forward).
-    payload_mass, p_FlangePayload = _payload(plant, hand, scene)
+    carried = [hand] + [gs.body.model_instance() for gs in gel_shear.values()]
+    payload_mass, p_FlangePayload = _payload(plant, carried, scene)
     control_model = make_control_model(payload_mass, p_FlangePayload)
     space = task.action_space(scenario)
     command = builder.AddNamedSystem("command", CartesianDisplacementCommand(space, scenario.policy_rate_hz))
@@ -301,8 +315,9 @@ def build_station(scenario: Scenario, *, meshcat: Meshcat | None = None,
     if scenario.gelsight.enabled:
         for i, side in enumerate(("left", "right")):
             config = config_replace(scenario.gelsight.sensor, seed=2 * scenario.gelsight.sensor.seed + i)
+            pad_body = gel_shear[side].body if gel_shear else f"panda_{side}finger"
             sensor = AddGelSightSensor(
-                builder, plant, scene_graph, f"panda_{side}finger", "gelsight_pad", f"gelsight_{side}",
+                builder, plant, scene_graph, pad_body, "gelsight_pad", f"gelsight_{side}",
                 config, name=f"gelsight_{side}", model_instance=hand,
             )
             systems[f"gelsight_{side}"] = sensor
@@ -337,16 +352,24 @@ def build_station(scenario: Scenario, *, meshcat: Meshcat | None = None,
     return Station(
         scenario=scenario, diagram=diagram, plant=plant, scene_graph=scene_graph, arm=arm,
         hand=hand, scene=scene, control_model=control_model, command=command, diff_ik=diff_ik,
-        meshcat=meshcat, visualizer=visualizer, systems=systems,
+        meshcat=meshcat, visualizer=visualizer, systems=systems, gel_shear=gel_shear,
     )
 
 
-def _payload(plant, hand, scene) -> tuple[float, np.ndarray]:
-    """Mass and flange-frame COM of hand + fingers + held object (for gravity comp)."""
+def _pad_geometry(plant, scene_graph, body, name: str):
+    inspector = scene_graph.model_inspector()
+    for gid in plant.GetCollisionGeometriesForBody(body):
+        if inspector.GetName(gid).split("::")[-1] == name:
+            return gid
+    raise ValueError(f"no collision geometry {name!r} on body {body.name()!r}")
+
+
+def _payload(plant, instances, scene) -> tuple[float, np.ndarray]:
+    """Mass and flange-frame COM of hand + fingers (+ gels) + held object (for gravity comp)."""
     ctx = plant.CreateDefaultContext()
     flange = plant.GetFrameByName("panda_link8")
     X_WF = flange.CalcPoseInWorld(ctx)
-    bodies = [plant.get_body(b) for b in plant.GetBodyIndices(hand)]
+    bodies = [plant.get_body(b) for m in instances for b in plant.GetBodyIndices(m)]
     masses, coms = [], []
     for b in bodies:
         m = b.default_mass()

@@ -43,11 +43,21 @@ SETTLE_TICKS = 5  # policy ticks (0.5 s) standing still before the descent
 TACTILE_INPUT_WH = (80, 60)  # the authors' tactile input size (FACTS.md): compare what a policy sees
 
 
-def _scenario(base: str) -> Scenario:
+# The TCP held sideways and in roll / pitch (robot.tcp_stiffness, see test_station.py) for the
+# pushes with the gels' shear compliance (section 2b).
+HOLD_TCP = [1500.0, 1500.0, 0.0, 8e4, 8e4, 0.0]
+
+
+def _scenario(base: str, gel_shear: bool = False) -> Scenario:
+    """The packing station on `base`; `gel_shear` turns on the gels' shear compliance
+    (robot.gel_shear) and holds the TCP (HOLD_TCP)."""
     sc = Scenario()
     sc.packing.base = base
     sc.camera.enabled = False
     sc.microphone.enabled = False  # not needed to feel the bumps; saves time
+    if gel_shear:
+        sc.robot.gel_shear.enabled = True
+        sc.robot.tcp_stiffness = list(HOLD_TCP)
     return sc.validate()
 
 
@@ -76,6 +86,8 @@ class Sample:
     a_W: np.ndarray  # peg axis (its +z, pointing down the grasp) in W
     R_TO: np.ndarray  # peg orientation in the TCP frame
     pads: dict = field(default_factory=dict)  # side -> PadSample
+    # side -> the gel's shear [u_x, u_y (m), twist (rad)] in S (robot.gel_shear), else empty
+    gel_u: dict = field(default_factory=dict)
 
 
 @dataclass
@@ -157,6 +169,7 @@ class _Push:
                         R_TO=(X_WT.inverse() @ X_WO).rotation().matrix().copy())
         for side in SIDES:
             sample.pads[side] = _pad_sample(st, sctx, pctx, side)
+        sample.gel_u = {side: gs.displacement(pctx) for side, gs in st.gel_shear.items()}
         ep.samples.append(sample)
         k = len(ep.samples) - 1
         if ep.hit is None and k > ep.ref_index and ep.load(k) > self.load_threshold:
@@ -170,8 +183,9 @@ class _Push:
 
 
 def push(base, seed, opening, *, descend_ticks=30, xy_range=0.003, start_above=(0.001, 0.003),
-         load_threshold=2.0, stop=None, mass=None, settle_ticks=SETTLE_TICKS) -> Episode:
-    station = build_station(_scenario(base))
+         load_threshold=2.0, stop=None, mass=None, settle_ticks=SETTLE_TICKS,
+         gel_shear=False) -> Episode:
+    station = build_station(_scenario(base, gel_shear))
     actions = np.zeros((settle_ticks + descend_ticks, 3))
     actions[settle_ticks:, 2] = -1.0
     task = _Push(station, opening, xy_range=xy_range, start_above=start_above,
@@ -188,10 +202,8 @@ def _after_hit(n):
     return lambda ep: ep.hit is not None and len(ep.samples) - 1 >= ep.hit + n
 
 
-@pytest.fixture(scope="module")
-def opening():
-    """Settled finger opening (m): the peg held still for 5 s from the task's own start."""
-    station = build_station(_scenario("back_flat"))
+def _settled_opening(gel_shear: bool) -> float:
+    station = build_station(_scenario("back_flat", gel_shear))
     task = packing.PackingTask(station.scenario)
     out = {}
 
@@ -214,6 +226,18 @@ def opening():
     q = out["q"]
     assert abs(q[0] - q[1]) < 1e-5 and g.PEG_RADIUS - 0.003 < q[0] < g.PEG_RADIUS
     return float(q.mean())
+
+
+@pytest.fixture(scope="module")
+def opening():
+    """Settled finger opening (m): the peg held still for 5 s from the task's own start."""
+    return _settled_opening(gel_shear=False)
+
+
+@pytest.fixture(scope="module")
+def opening_gel_shear():
+    """The same with the gels' shear compliance and the TCP held."""
+    return _settled_opening(gel_shear=True)
 
 
 # ------------------------------------------------------------------------------ helpers
@@ -366,27 +390,74 @@ def test_back_and_left_flat_are_told_apart_by_touch(flat_pushes, source):
     print("\n" + msg)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "station physics: on both flat bumps the peg turns in the grasp about the same axis (the "
-    "pads' normal). Its tip sticks on the shelf while the joint-PD arm yields about 9 mm in +x "
-    "under the upward load, so the grasp drags the peg top sideways whatever the bump; the "
-    "bump's own moment only changes the load share between the pads (test above). Holding the "
-    "TCP (robot.tcp_stiffness) removes the drag but leaves no tilt to see (< 0.01 deg): the "
-    "friction-held two-pad grasp has no elastic mode for the bumps' small moments (the plant "
-    "has no gel shear compliance; adding it, tried, still turns both about the normal, "
-    "2.1 deg apart). See docs/gelsight.md, 'In the packing station'."))
-def test_flat_bumps_tilt_the_peg_about_different_axes(flat_pushes):
-    """The paper: the two flat bumps tilt the peg in different directions. Measured here from
-    the plant: the peg's rotation in the grasp 0.3 s after the 2 N contact, mean axis per base;
-    the two axes should differ by more than 45 deg."""
-    axes = {}
+# ------------- 2b. with the gels' shear compliance: the flat bumps tilt the peg about their own axes
+# In the default station the two flat bumps turn the peg about the same axis, the pads' normal:
+# the tip sticks on the shelf while the joint-PD arm yields sideways under the upward load, so
+# the grasp drags the peg top the same way on every bump, and friction on the rigid-surfaced
+# gels holds the peg against the bumps' own moments (docs/gelsight.md, 'In the packing
+# station'). A real gel shears; with robot.gel_shear and the TCP held (HOLD_TCP), each bump's
+# moment turns the peg about its own axis.
+AFTER_HIT_LONG = 15  # samples (0.5 s) after the 2 N contact; the load has reached about 8.5 N
+
+
+@pytest.fixture(scope="module")
+def flat_pushes_gel_shear(opening_gel_shear):
+    return {(base, seed): push(base, seed, opening_gel_shear, xy_range=FLAT_XY_RANGE,
+                               descend_ticks=45, stop=_after_hit(AFTER_HIT_LONG), gel_shear=True)
+            for base in FLAT_BASES for seed in TRAIN_SEEDS + TEST_SEEDS}
+
+
+def test_flat_bumps_tilt_the_peg_about_different_axes(flat_pushes_gel_shear):
+    """The back shelf supports the tip off the peg's axis along x_W and turns the peg about the
+    pads' normal (y_T); the left shelf's offset is along y_W and turns it about x_T, out of the
+    pads' plane. The peg's rotation in the grasp 0.5 s after the 2 N contact, 13 seeds per base
+    (plant poses): the two bases' mean axes are more than 45 deg apart, the left one within
+    20 deg of x_T, and each mean rotation exceeds 0.01 deg, ten times what friction creep gives
+    on the back shelf with rigid-surfaced gels (0.001 deg)."""
+    axes, means = {}, {}
     for base in FLAT_BASES:
-        vs = [rotation_in_grasp(ep, ep.hit + AFTER_HIT) for (b, s), ep in flat_pushes.items()
-              if b == base]
-        mean = np.mean([v / np.linalg.norm(v) for v in vs], axis=0)
-        axes[base] = (mean / np.linalg.norm(mean), np.round(np.mean(vs, axis=0), 3))
-    angle = math.degrees(math.acos(np.clip(axes["back_flat"][0] @ axes["left_flat"][0], -1, 1)))
-    assert angle > 45.0, f"axes (unit, mean rotation vector deg, TCP frame): {axes}; {angle:.1f} deg apart"
+        vs = [rotation_in_grasp(ep, ep.hit + AFTER_HIT_LONG)
+              for (b, _), ep in flat_pushes_gel_shear.items() if b == base]
+        unit = np.mean([v / np.linalg.norm(v) for v in vs], axis=0)
+        axes[base] = unit / np.linalg.norm(unit)
+        means[base] = np.mean(vs, axis=0)
+    angle = math.degrees(math.acos(np.clip(axes["back_flat"] @ axes["left_flat"], -1, 1)))
+    msg = (f"unit mean axes {({b: np.round(a, 2) for b, a in axes.items()})}, mean rotation "
+           f"vectors (deg, TCP frame) {({b: np.round(m, 3) for b, m in means.items()})}; "
+           f"{angle:.1f} deg apart")
+    assert angle > 45.0, msg
+    assert abs(axes["left_flat"][0]) > math.cos(math.radians(20.0)), msg
+    assert all(np.linalg.norm(m) > 0.01 for m in means.values()), msg
+    print("\n" + msg)
+
+
+def pressure_centre_split_px(ep: Episode, k: int) -> float:
+    """How far the pressure centroid along x_S (down the finger, pixels) moved on the pad at +y_W
+    minus on the other, sample k against the reference: a turn of the peg about x_W presses its
+    upper part into one pad and its lower part into the other."""
+    def centre(sample, side):
+        P = sample.pads[side].pressure.astype(np.float64)
+        return float((P.sum(axis=0) * np.arange(P.shape[1])).sum() / P.sum())
+    plus, minus = _plus_y_pad(ep)
+    return ((centre(ep.samples[k], plus) - centre(ep.ref, plus))
+            - (centre(ep.samples[k], minus) - centre(ep.ref, minus)))
+
+
+def test_out_of_plane_tilt_shows_in_the_pressure_maps(flat_pushes_gel_shear):
+    """The left shelf's out-of-plane turn shows in the two pads' ``pressure_map``: their pressure
+    centroids move apart along the finger, while the back shelf's in-plane turn leaves them
+    together. A nearest-centroid rule on that split, fitted on 3 seeds per base, labels all 10
+    test seeds of each base."""
+    feats = {key: pressure_centre_split_px(ep, ep.hit + AFTER_HIT_LONG)
+             for key, ep in flat_pushes_gel_shear.items()}
+    centre = {b: np.mean([feats[(b, s)] for s in TRAIN_SEEDS]) for b in FLAT_BASES}
+    table = {b: [round(feats[(b, s)], 2) for s in TEST_SEEDS] for b in FLAT_BASES}
+    msg = f"pressure-centre split (px): class centres {centre}, test features {table}"
+    wrong = [(b, s) for b in FLAT_BASES for s in TEST_SEEDS
+             if min(FLAT_BASES, key=lambda c: abs(feats[(b, s)] - centre[c])) != b]
+    assert not wrong, f"misclassified {wrong}; {msg}"
+    assert centre["left_flat"] - centre["back_flat"] > 1.0, msg
+    print("\n" + msg)
 
 
 # ------------------------------------------ 3. hard and soft slanted feel alike at first touch
@@ -489,6 +560,45 @@ def test_held_weight_shows_as_shear_along_gravity(held):
     for s in SIDES:
         assert along[s][0] > 0 and np.all(np.diff(along[s]) > 0), msg
     print("\n" + msg)
+
+
+@pytest.fixture(scope="module")
+def held_gel_shear(opening_gel_shear):
+    """As `held`, with the gels' shear compliance (robot.gel_shear) and the TCP held."""
+    return {m: push("back_flat", 0, opening_gel_shear, descend_ticks=0, settle_ticks=15, mass=m,
+                    start_above=(0.010, 0.012), gel_shear=True).samples[-1] for m in MASSES}
+
+
+def test_gel_shear_carries_the_held_weight(held_gel_shear):
+    """With robot.gel_shear the held peg's weight shears both gels down the finger (+x_S):
+    k (u_left + u_right) = m g within 3 % (k = robot.gel_shear.shear_stiffness), and each pad's
+    contact imprints move with the gels: from the lightest to the heaviest mass the two pads'
+    ``pressure_map`` centroids move along x_S, on average by the gels' mean shear within 5 %
+    (per pad they differ, by equal and opposite amounts: how the weight is shared between the
+    pads is statically indeterminate, and as the share changes the peg turns slightly out of
+    the pads' plane, see ``pressure_centre_split_px``)."""
+    sc = _scenario("back_flat", gel_shear=True)
+    k, px_mm = sc.robot.gel_shear.shear_stiffness, sc.gelsight.sensor.pixel_size_mm
+    rows = []
+    for m in MASSES:
+        u = {s: held_gel_shear[m].gel_u[s] for s in SIDES}
+        carried = k * sum(u[s][0] for s in SIDES)
+        rows.append((m, {s: np.round(u[s][:2] * 1e6, 1) for s in SIDES}, round(carried, 4),
+                     round(m * 9.81, 4)))
+        assert carried == pytest.approx(m * 9.81, rel=0.03), rows
+    lo, hi = held_gel_shear[MASSES[0]], held_gel_shear[MASSES[-1]]
+
+    def centre_mm(sample, side):
+        P = sample.pads[side].pressure.astype(np.float64)
+        return float((P.sum(axis=0) * np.arange(P.shape[1])).sum() / P.sum()) * px_mm
+
+    moved = {s: centre_mm(hi, s) - centre_mm(lo, s) for s in SIDES}
+    sheared = {s: (hi.gel_u[s][0] - lo.gel_u[s][0]) * 1e3 for s in SIDES}
+    rows.append({s: (round(moved[s] * 1e3, 1), round(sheared[s] * 1e3, 1)) for s in SIDES})
+    assert np.mean(list(moved.values())) == pytest.approx(np.mean(list(sheared.values())), rel=0.05), rows
+    assert all(m > 0 for m in moved.values()), rows
+    print("\n(mass kg, gel shear um in S, k sum u N, m g N) ... {pad: (imprint moved, gel sheared) um}:",
+          rows)
 
 
 # --------------------------------------------------------------------------- 5. determinism
