@@ -371,6 +371,19 @@ def _flat_features(flat_pushes, source):
     return out
 
 
+def _nearest_centroid_labels_all(feats: dict, source: str) -> tuple[dict, str]:
+    """Fits a nearest-centroid rule on the TRAIN_SEEDS of each flat base and asserts that it
+    labels every TEST_SEEDS episode; returns the class centres and a message."""
+    centre = {b: np.mean([feats[(b, s)] for s in TRAIN_SEEDS]) for b in FLAT_BASES}
+    table = {b: [round(feats[(b, s)], 3) for s in TEST_SEEDS] for b in FLAT_BASES}
+    msg = f"{source}: class centres {centre}, test features {table}"
+    wrong = [(b, s) for b in FLAT_BASES for s in TEST_SEEDS
+             if min(FLAT_BASES, key=lambda c: abs(feats[(b, s)] - centre[c])) != b]
+    assert not wrong, f"misclassified {wrong}; {msg}"
+    print("\n" + msg)
+    return centre, msg
+
+
 @pytest.mark.parametrize("source", ["markers", "image"])
 def test_back_and_left_flat_are_told_apart_by_touch(flat_pushes, source):
     """The left shelf supports the peg off its axis towards +y_W, so the pad on that side takes
@@ -379,15 +392,8 @@ def test_back_and_left_flat_are_told_apart_by_touch(flat_pushes, source):
     on the load-share asymmetry, fitted on 3 seeds per base, labels all 10 test seeds of each
     base, from ``marker_displacement`` and, independently, from the tactile images, with the
     peg landing anywhere in the expert's alignment spread."""
-    feats = _flat_features(flat_pushes, source)
-    centre = {b: np.mean([feats[(b, s)] for s in TRAIN_SEEDS]) for b in FLAT_BASES}
-    table = {b: [round(feats[(b, s)], 3) for s in TEST_SEEDS] for b in FLAT_BASES}
-    msg = f"{source}: class centres {centre}, test features {table}"
-    wrong = [(b, s) for b in FLAT_BASES for s in TEST_SEEDS
-             if min(FLAT_BASES, key=lambda c: abs(feats[(b, s)] - centre[c])) != b]
-    assert not wrong, f"misclassified {wrong}; {msg}"
+    centre, msg = _nearest_centroid_labels_all(_flat_features(flat_pushes, source), source)
     assert centre["left_flat"] - centre["back_flat"] > 0.1, msg
-    print("\n" + msg)
 
 
 # ------------- 2b. with the gels' shear compliance: the flat bumps tilt the peg about their own axes
@@ -458,13 +464,109 @@ def test_flat_bumps_are_told_apart_by_touch_with_gel_shear(flat_pushes_gel_shear
                  for key, ep in flat_pushes_gel_shear.items()}
     else:
         feats = _flat_features(flat_pushes_gel_shear, source)
-    centre = {b: np.mean([feats[(b, s)] for s in TRAIN_SEEDS]) for b in FLAT_BASES}
-    table = {b: [round(feats[(b, s)], 3) for s in TEST_SEEDS] for b in FLAT_BASES}
-    msg = f"{source}: class centres {centre}, test features {table}"
-    wrong = [(b, s) for b in FLAT_BASES for s in TEST_SEEDS
-             if min(FLAT_BASES, key=lambda c: abs(feats[(b, s)] - centre[c])) != b]
-    assert not wrong, f"misclassified {wrong}; {msg}"
+    centre, msg = _nearest_centroid_labels_all(feats, source)
     assert centre["left_flat"] > centre["back_flat"], msg
+
+
+# ------------------------------------------ 3. hard and soft slanted feel alike at first touch
+FIRST_TOUCH_N = 0.5
+
+
+@pytest.fixture(scope="module")
+def first_touch(opening):
+    """Both pads' frames at the first sample (30 Hz) whose load exceeds 0.5 N, 3 seeds per
+    base."""
+    out = {}
+    for base in ("hard_slanted", "soft_slanted", "back_flat"):
+        for seed in (0, 1, 2):
+            ep = push(base, seed, opening, descend_ticks=60, xy_range=0.002,
+                      load_threshold=FIRST_TOUCH_N, stop=_after_hit(0))
+            assert ep.hit is not None, f"{base} seed {seed}: no contact"
+            k = ep.hit
+            out[(base, seed)] = dict(
+                load=ep.load(k),
+                image=np.concatenate([cv2.resize(
+                    tactile_difference_image(ep.samples[k].pads[s].image, ep.ref.pads[s].image),
+                    TACTILE_INPUT_WH, interpolation=cv2.INTER_AREA) for s in SIDES]),
+                markers=np.concatenate([ep.marker_change(k, s) for s in SIDES]))
+    return out
+
+
+def _mean_distance(first_touch, a, b, fn):
+    keys = sorted(first_touch)
+    vals = [fn(first_touch[i], first_touch[j]) for i in keys for j in keys
+            if i[0] == a and j[0] == b and i != j]
+    return float(np.mean(vals))
+
+
+@pytest.mark.parametrize("what", ["image", "markers"])
+def test_hard_and_soft_slanted_feel_alike_at_first_touch(first_touch, what):
+    """At the first sample over 0.5 N the hard and the soft slope give nearly the same tactile
+    frames (both pads), at least twice as close to each other as either is to the back flat
+    bump: ``tactile_difference_image`` at the policy's 80 x 60 input (mean absolute difference,
+    grey levels; the sensor noise alone gives about 1.7 between two frames) and the marker
+    field change (RMS, um)."""
+    if what == "image":
+        fn = lambda p, q: float(np.abs(p["image"] - q["image"]).mean() * 255.0)  # noqa: E731
+    else:
+        fn = lambda p, q: float(np.sqrt(((p["markers"] - q["markers"]) ** 2).sum(-1).mean()) * 1e3)  # noqa: E731
+    d = {pair: _mean_distance(first_touch, *pair, fn) for pair in [
+        ("hard_slanted", "soft_slanted"), ("hard_slanted", "back_flat"),
+        ("soft_slanted", "back_flat"), ("hard_slanted", "hard_slanted"),
+        ("soft_slanted", "soft_slanted")]}
+    loads = {k: round(v["load"], 2) for k, v in first_touch.items()}
+    msg = f"{what} distances {d}; loads at the sample (N) {loads}"
+    alike = d[("hard_slanted", "soft_slanted")]
+    assert alike < 0.5 * min(d[("hard_slanted", "back_flat")], d[("soft_slanted", "back_flat")]), msg
+    print("\n" + msg)
+
+
+# ----------------------------------------------------------- 4. held weight shows as shear
+MASSES = (0.03, 0.06, 0.12)
+
+
+@pytest.fixture(scope="module")
+def held(opening):
+    """The peg held still for 1.5 s with each mass; both pads' last samples."""
+    out = {}
+    for m in MASSES:
+        ep = push("back_flat", 0, opening, descend_ticks=0, settle_ticks=15, mass=m,
+                  start_above=(0.010, 0.012))
+        out[m] = ep.samples[-1]
+    return out
+
+
+def test_held_weight_shows_as_shear_along_gravity(held):
+    """Held still, the peg's weight is carried by friction: the markers of both pads move along
+    gravity projected into the pad plane (+x_S, down the finger), by an amount proportional to
+    the mass. Summed over the pads in W, the mean marker displacement equals
+    m g H / (G A_image) (gel thickness H, shear modulus G, imaged area A) within 5 %, and points
+    along -z_W within 2 deg. How the weight is shared between the pads (and a small twist couple
+    in y_S) is statically indeterminate and set by the start transient, so per pad only the
+    along-gravity component is checked: positive and growing with the mass."""
+    cfg = Scenario().gelsight.sensor
+    w_mm, h_mm = cfg.field_of_view_mm
+    per_kg = 9.81 * cfg.gel_thickness_m / (cfg.shear_modulus_pa * w_mm * h_mm * 1e-6) * 1e3  # mm/kg
+    rows, along = [], {s: [] for s in SIDES}
+    for m in MASSES:
+        tick = held[m]
+        total_W = np.zeros(3)
+        for s in SIDES:
+            pad = tick.pads[s]
+            u = pad.markers[..., :2].mean(axis=(0, 1))  # mm, in S
+            g_S = pad.R_WS.T @ np.array([0.0, 0.0, -1.0])
+            g_in = g_S[:2] / np.linalg.norm(g_S[:2])
+            assert g_in[0] > 0.99  # gravity in the pad plane is +x_S (down the finger)
+            along[s].append(float(u @ g_in))
+            total_W += pad.R_WS[:, :2] @ u
+        angle = math.degrees(math.acos(-total_W[2] / np.linalg.norm(total_W)))
+        rows.append((m, np.round(total_W * 1e3, 2), round(m * per_kg * 1e3, 2), round(angle, 2),
+                     {s: round(along[s][-1] * 1e3, 2) for s in SIDES}))
+        msg = f"(mass kg, total shear in W um, expected um, deg off gravity, per pad um): {rows}"
+        assert angle < 2.0, msg
+        assert np.linalg.norm(total_W) == pytest.approx(m * per_kg, rel=0.05), msg
+    for s in SIDES:
+        assert along[s][0] > 0 and np.all(np.diff(along[s]) > 0), msg
     print("\n" + msg)
 
 
