@@ -32,6 +32,7 @@ import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any, Callable
 
 import numpy as np
 
@@ -187,12 +188,17 @@ def task_metric(task: str, outcome) -> dict:
 
 # ------------------------------------------------------------------ worker side
 _LOOPS: dict = {}
+# A worker keeps the stations of its latest few (checkpoint, condition) pairs: one pool runs
+# the trials of several checkpoints in turn (evaluate_plans), each needing its own station.
+_MAX_LOOPS = 6
 
 
 def _loop(scenario_yaml: str, checkpoint: str, policy_kw: dict, meshcat: bool):
     key = (scenario_yaml, checkpoint, json.dumps(policy_kw, sort_keys=True), meshcat)
     loop = _LOOPS.get(key)
     if loop is None:
+        while len(_LOOPS) >= _MAX_LOOPS:
+            _LOOPS.pop(next(iter(_LOOPS)))
         from mulsa_drake.episodes import start_meshcat, task_for
         from mulsa_drake.policy_system import FusionPolicySystem
         from mulsa_drake.station import build_station
@@ -248,12 +254,27 @@ def _jsonable(v):
 
 
 # ------------------------------------------------------------------ parent side
-def evaluate(checkpoint, base: Scenario, conditions: list[str], trials_per_condition: int, out, *,
-             workers: int | None = None, seed_offset: int = EVAL_SEED_OFFSET, videos: int = 0,
-             replays: int = 0, progress: bool = True, use_cache: bool = True,
-             alignment: str = "auto") -> EvaluationReport:
-    """Runs the evaluation and writes its files (see the module docstring)."""
-    from mulsa_drake.learning.checkpoint import read_meta
+@dataclass
+class EvaluationPlan:
+    """One checkpoint's trials, validated and ready to run (:func:`plan_evaluation`)."""
+
+    checkpoint: str  # the resolved checkpoint file
+    meta: dict
+    task: str
+    method: str
+    conditions: list
+    jobs: list  # (condition, seed, record a video, record a replay), in submission order
+    scenario_yaml: dict  # condition -> the trial scenario as YAML (what a worker rebuilds)
+    policy_kw: dict
+    out: Path
+
+
+def plan_evaluation(checkpoint, base: Scenario, conditions: list[str], trials_per_condition: int, out, *,
+                    seed_offset: int = EVAL_SEED_OFFSET, videos: int = 0, replays: int = 0,
+                    use_cache: bool = True, alignment: str = "auto") -> EvaluationPlan:
+    """Checks the input (bad values raise :class:`EvaluationError` before any worker starts),
+    creates ``out`` and lists the trials (see the module docstring)."""
+    from mulsa_drake.learning.checkpoint import load_checkpoint, read_meta
     from mulsa_drake.policy_system import resolve_checkpoint_path
 
     if trials_per_condition < 1:
@@ -272,8 +293,6 @@ def evaluate(checkpoint, base: Scenario, conditions: list[str], trials_per_condi
         raise EvaluationError(f"checkpoint {str(checkpoint)!r} has no window_config")
     scenarios = {c: scenario_for(base, c) for c in conditions}
     # Build one policy here first: a bad checkpoint / station pairing fails before any worker.
-    from mulsa_drake.learning.checkpoint import load_checkpoint
-
     load_checkpoint(ck)
     outp = Path(out)
     outp.mkdir(parents=True, exist_ok=True)
@@ -281,41 +300,78 @@ def evaluate(checkpoint, base: Scenario, conditions: list[str], trials_per_condi
         from mulsa_drake.data.store import Dataset
 
         Dataset.create_or_open(outp / "episodes", base.task, {"created_by": "mulsa evaluate"})
-    yaml_of = {c: dump_scenario(sc) for c, sc in scenarios.items()}
     jobs = []  # round robin over conditions: media go to the first trials of each condition
     for i in range(trials_per_condition):
         for c in conditions:
             n = len(jobs)
             jobs.append((c, seed_offset + i, n < videos, n < replays))
-    policy_kw = {"use_cache": use_cache, "alignment": alignment}
+    return EvaluationPlan(checkpoint=str(ck), meta=meta, task=base.task, method=method_label(meta),
+                          conditions=list(conditions), jobs=jobs,
+                          scenario_yaml={c: dump_scenario(sc) for c, sc in scenarios.items()},
+                          policy_kw={"use_cache": use_cache, "alignment": alignment}, out=outp)
+
+
+def evaluate_plans(plans: list[EvaluationPlan], *, workers: int | None = None, progress: bool = True,
+                   on_report: Callable[[EvaluationReport], Any] | None = None,
+                   desc: str = "trials") -> list[EvaluationReport]:
+    """Runs the plans' trials in one pool of worker processes and writes each plan's files as
+    soon as its last trial is in (``on_report`` is then called with its report).
+
+    The trials are queued plan by plan, so the pool starts once and a worker moves on to the
+    next checkpoint while the previous one's last trials finish (no idle core at each
+    checkpoint's end). A plan's ``wall_time`` is the time from the previous plan's completion
+    (or the start) to its own; they add up to the whole run."""
+    jobs = [(k, job) for k, plan in enumerate(plans) for job in plan.jobs]
+    if not jobs:
+        return []
     workers = max(1, min(workers or os.cpu_count() or 1, len(jobs)))
-    report = EvaluationReport(out=str(outp), task=base.task, method=method_label(meta))
-    t0 = time.perf_counter()
+    results: list[list[TrialResult]] = [[] for _ in plans]
+    reports: list[EvaluationReport | None] = [None] * len(plans)
     from tqdm import tqdm
 
-    bar = tqdm(total=len(jobs), desc="trials", unit="trial", disable=not progress, dynamic_ncols=True)
-    results = []
+    bar = tqdm(total=len(jobs), desc=desc, unit="trial", disable=not progress, dynamic_ncols=True)
+    t_last = time.perf_counter()
     ctx = mp.get_context("spawn")
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=init_worker) as pool:
-        pending = {pool.submit(_run_one, yaml_of[c], str(ck), policy_kw, seed, str(outp), v, r): (c, seed)
-                   for c, seed, v, r in jobs}
+        pending = {pool.submit(_run_one, plans[k].scenario_yaml[c], plans[k].checkpoint, plans[k].policy_kw,
+                               seed, str(plans[k].out), v, r): k
+                   for k, (c, seed, v, r) in jobs}
         while pending:
             done, _ = wait(pending, return_when=FIRST_COMPLETED)
             for f in done:
-                pending.pop(f)
-                res = f.result()
-                results.append(TrialResult(**res))
+                k = pending.pop(f)
+                results[k].append(TrialResult(**f.result()))
                 bar.update(1)
-                ok = sum(r.success for r in results)
-                bar.set_postfix_str(f"success {ok}/{len(results)}")
+                ok = sum(r.success for rs in results for r in rs)
+                bar.set_postfix_str(f"success {ok}/{sum(len(rs) for rs in results)}")
+                if len(results[k]) == len(plans[k].jobs):
+                    now = time.perf_counter()
+                    reports[k] = _finish(plans[k], results[k], now - t_last)
+                    t_last = now
+                    if on_report is not None:
+                        on_report(reports[k])
     bar.close()
-    order = {c: i for i, c in enumerate(conditions)}
-    results.sort(key=lambda r: (order[r.condition], r.seed))
-    report.trials = results
-    report.wall_time = time.perf_counter() - t0
-    report.table = format_table(base.task, report.method, results, conditions)
-    report.files = write_results(outp, report, meta)
+    return reports
+
+
+def _finish(plan: EvaluationPlan, results: list[TrialResult], wall_time: float) -> EvaluationReport:
+    order = {c: i for i, c in enumerate(plan.conditions)}
+    results = sorted(results, key=lambda r: (order[r.condition], r.seed))
+    report = EvaluationReport(out=str(plan.out), task=plan.task, method=plan.method, trials=results,
+                              wall_time=wall_time)
+    report.table = format_table(plan.task, plan.method, results, plan.conditions)
+    report.files = write_results(plan.out, report, plan.meta)
     return report
+
+
+def evaluate(checkpoint, base: Scenario, conditions: list[str], trials_per_condition: int, out, *,
+             workers: int | None = None, seed_offset: int = EVAL_SEED_OFFSET, videos: int = 0,
+             replays: int = 0, progress: bool = True, use_cache: bool = True,
+             alignment: str = "auto") -> EvaluationReport:
+    """Runs the evaluation and writes its files (see the module docstring)."""
+    plan = plan_evaluation(checkpoint, base, conditions, trials_per_condition, out, seed_offset=seed_offset,
+                           videos=videos, replays=replays, use_cache=use_cache, alignment=alignment)
+    return evaluate_plans([plan], workers=workers, progress=progress)[0]
 
 
 def write_results(outp: Path, report: EvaluationReport, meta: dict) -> list[str]:

@@ -345,28 +345,42 @@ def train_all(task: str, methods: list[str], data: Path, out: Path, preset: Repr
     return {m: done[m] for m in methods}
 
 
-def evaluate_stage(task: str, method: str, out: Path, preset: ReproducePreset, base: Scenario | None, workers,
-                   progress, log) -> MethodResult:
-    from mulsa_drake.evaluation import evaluate
+def evaluate_all(task: str, methods: list[str], out: Path, preset: ReproducePreset, base: Scenario | None,
+                 workers, progress, log) -> dict[str, MethodResult]:
+    """Evaluates every method's checkpoint (those evaluated earlier are read back), all in one
+    pool of workers (:func:`mulsa_drake.evaluation.evaluate_plans`)."""
+    from mulsa_drake.evaluation import evaluate_plans, plan_evaluation
 
-    ev = out / "eval" / task / method
     conds = _conditions(task)
     n = preset.pouring_trials_per_mass if task == "pouring" else preset.packing_trials_per_base
-    done = ev / "trials.json"
-    if done.is_file():
-        stored = json.loads(done.read_text())
-        trials = stored.get("trials", [])
-        if len(trials) == n * len(conds) and {t["condition"] for t in trials} == set(conds):
-            log(f"[{task}] {LABELS[method]}: evaluated earlier")
-            return MethodResult(task, method, trials, eval_dir=str(ev), wall_time=stored.get("wall_time", 0.0))
-    media = method == "mulsa_vat"
-    rep = evaluate(out / "runs" / task / method, _eval_scenario(task, base, preset), conds, n, ev,
-                   workers=workers, videos=preset.videos if media else 0, replays=preset.replays if media else 0,
-                   progress=progress)
-    log(f"[{task}] {LABELS[method]}: {sum(r.success for r in rep.trials)}/{len(rep.trials)} successful trials "
-        f"in {rep.wall_time:.0f} s")
-    return MethodResult(task, method, [dataclasses.asdict(r) for r in rep.trials], eval_dir=str(ev),
-                        wall_time=rep.wall_time)
+    out_of = {m: out / "eval" / task / m for m in methods}
+    results: dict[str, MethodResult] = {}
+    plans = {}
+    for m in methods:
+        done = out_of[m] / "trials.json"
+        if done.is_file():
+            stored = json.loads(done.read_text())
+            trials = stored.get("trials", [])
+            if len(trials) == n * len(conds) and {t["condition"] for t in trials} == set(conds):
+                log(f"[{task}] {LABELS[m]}: evaluated earlier")
+                results[m] = MethodResult(task, m, trials, eval_dir=str(out_of[m]),
+                                          wall_time=stored.get("wall_time", 0.0))
+                continue
+        media = m == "mulsa_vat"
+        plans[m] = plan_evaluation(out / "runs" / task / m, _eval_scenario(task, base, preset), conds, n, out_of[m],
+                                   videos=preset.videos if media else 0, replays=preset.replays if media else 0)
+    by_out = {str(p.out): m for m, p in plans.items()}
+
+    def reported(rep):
+        m = by_out[rep.out]
+        log(f"[{task}] {LABELS[m]}: {sum(r.success for r in rep.trials)}/{len(rep.trials)} successful trials "
+            f"(done {rep.wall_time:.0f} s after the previous method)")
+        results[m] = MethodResult(task, m, [dataclasses.asdict(r) for r in rep.trials], eval_dir=rep.out,
+                                  wall_time=rep.wall_time)
+
+    evaluate_plans(list(plans.values()), workers=workers, progress=progress, on_report=reported,
+                   desc=f"trials ({task})")
+    return {m: results[m] for m in methods}
 
 
 # ------------------------------------------------------------------ the study
@@ -402,8 +416,9 @@ def reproduce(task: str | list[str] = "all", preset: str | ReproducePreset = "qu
         trained = train_all(grp, rows, data, outp, pr, workers, progress, log)
         report.stage_times[f"{grp}.train"] = round(time.perf_counter() - t0, 1)
         t0 = time.perf_counter()
+        evaluated = evaluate_all(grp, rows, outp, pr, base, workers, progress, log)
         for m in rows:
-            res = evaluate_stage(grp, m, outp, pr, base, workers, progress, log)
+            res = evaluated[m]
             res.train = trained[m]
             report.results.append(res)
         report.stage_times[f"{grp}.evaluate"] = round(time.perf_counter() - t0, 1)
@@ -621,7 +636,10 @@ def write_report(out: Path, preset: ReproducePreset, report: ReproduceReport) ->
                 dst = figs / f"fig5_{r.task}.png"
                 shutil.copyfile(fig5, dst)
                 lines.append(f"![Fig. 5 {r.task}](figures/{dst.name})")
-    lines += ["", "## Runs", "", "| task | method | train: best acc (epoch) | train s | eval s | eval folder |",
+    lines += ["", "## Runs", "", "Training runs several methods at once and evaluation queues every method's "
+              "trials in one pool, so a method's eval s is the time from the previous method's last trial "
+              "to its own (they add up to the stage).", "",
+              "| task | method | train: best acc (epoch) | train s | eval s | eval folder |",
               "|---|---|---|---|---|---|"]
     for r in report.results:
         acc = r.train.get("best_metric")
