@@ -4,7 +4,9 @@
 ``trials_per_condition`` trials per condition (packing base, or pouring ``mass_<g>``) from
 random starts with seeds ``seed_offset + i`` (default 100000 +: disjoint from the
 collection's seeds 0, 1, ...), in spawned worker processes (one station and policy per
-process and condition, reused across trials), and writes into ``out``:
+process and condition, reused across trials), and writes into ``out``. It is
+:func:`plan_evaluation` (checks, trial list) then :func:`evaluate_plans`, which runs several
+checkpoints' plans in one pool (``mulsa reproduce`` evaluates all methods that way). Files:
 
 * ``trials.csv`` / ``trials.json``: condition, seed, success, reason, duration (wall s),
   sim_time (s) (+ the task metric, e.g. pouring's ``error_g``);
