@@ -229,8 +229,8 @@ def build_station(scenario: Scenario, *, meshcat: Meshcat | None = None,
     plant.Finalize()
 
     # Arm: action -> goal pose -> diff IK -> joint PD (+ gravity feed-forward).
-    carried = [hand] + [gs.body.model_instance() for gs in gel_shear.values()]
-    payload_mass, p_FlangePayload = _payload(plant, carried, scene)
+    # The gel-shear bodies (robot.gel_shear) have gravity off: no weight to compensate.
+    payload_mass, p_FlangePayload = _payload(plant, [hand], scene)
     control_model = make_control_model(payload_mass, p_FlangePayload)
     space = task.action_space(scenario)
     command = builder.AddNamedSystem("command", CartesianDisplacementCommand(space, scenario.policy_rate_hz))
@@ -365,7 +365,7 @@ def _pad_geometry(plant, scene_graph, body, name: str):
 
 
 def _payload(plant, instances, scene) -> tuple[float, np.ndarray]:
-    """Mass and flange-frame COM of hand + fingers (+ gels) + held object (for gravity comp)."""
+    """Mass and flange-frame COM of the instances' bodies + held object (for gravity comp)."""
     ctx = plant.CreateDefaultContext()
     flange = plant.GetFrameByName("panda_link8")
     X_WF = flange.CalcPoseInWorld(ctx)
