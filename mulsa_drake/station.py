@@ -89,7 +89,7 @@ from mulsa_drake.control.gripper import GripperForceController
 from mulsa_drake.paths import add_model_packages, model_url
 from mulsa_drake.sensors.camera import add_rgb_camera
 from mulsa_drake.sensors.gel_shear import AddGelShearCompliance
-from mulsa_drake.sensors.gelsight import AddGelSightSensor
+from mulsa_drake.sensors.gelsight import AddGelSightSensor, find_pad_geometry
 from mulsa_drake.sensors.gelsight_render import config_replace
 from mulsa_drake.sensors.microphone import AddContactMicrophone
 
@@ -215,7 +215,7 @@ def build_station(scenario: Scenario, *, meshcat: Meshcat | None = None,
         gs = scenario.robot.gel_shear
         for side in ("left", "right"):
             finger = plant.GetBodyByName(f"panda_{side}finger", hand)
-            pad = _pad_geometry(plant, scene_graph, finger, "gelsight_pad")
+            pad = find_pad_geometry(plant, scene_graph, finger, "gelsight_pad")
             gel_shear[side] = AddGelShearCompliance(
                 plant, scene_graph, pad, plant.GetFrameByName(f"gelsight_{side}", hand),
                 shear_stiffness=gs.shear_stiffness, twist_stiffness=gs.twist_stiffness,
@@ -354,14 +354,6 @@ def build_station(scenario: Scenario, *, meshcat: Meshcat | None = None,
         hand=hand, scene=scene, control_model=control_model, command=command, diff_ik=diff_ik,
         meshcat=meshcat, visualizer=visualizer, systems=systems, gel_shear=gel_shear,
     )
-
-
-def _pad_geometry(plant, scene_graph, body, name: str):
-    inspector = scene_graph.model_inspector()
-    for gid in plant.GetCollisionGeometriesForBody(body):
-        if inspector.GetName(gid).split("::")[-1] == name:
-            return gid
-    raise ValueError(f"no collision geometry {name!r} on body {body.name()!r}")
 
 
 def _payload(plant, instances, scene) -> tuple[float, np.ndarray]:

@@ -437,16 +437,19 @@ def test_flat_bumps_tilt_the_peg_about_different_axes(flat_pushes_gel_shear):
     print("\n" + msg)
 
 
+def pressure_centre_col(pad: PadSample) -> float:
+    """Column (x_S, pixels) of the pad's pressure centroid."""
+    P = pad.pressure.astype(np.float64)
+    return float((P.sum(axis=0) * np.arange(P.shape[1])).sum() / P.sum())
+
+
 def pressure_centre_split_px(ep: Episode, k: int) -> float:
     """How far the pressure centroid along x_S (down the finger, pixels) moved on the pad at +y_W
     minus on the other, sample k against the reference: a turn of the peg about x_W presses its
     upper part into one pad and its lower part into the other."""
-    def centre(sample, side):
-        P = sample.pads[side].pressure.astype(np.float64)
-        return float((P.sum(axis=0) * np.arange(P.shape[1])).sum() / P.sum())
     plus, minus = _plus_y_pad(ep)
-    return ((centre(ep.samples[k], plus) - centre(ep.ref, plus))
-            - (centre(ep.samples[k], minus) - centre(ep.ref, minus)))
+    return ((pressure_centre_col(ep.samples[k].pads[plus]) - pressure_centre_col(ep.ref.pads[plus]))
+            - (pressure_centre_col(ep.samples[k].pads[minus]) - pressure_centre_col(ep.ref.pads[minus])))
 
 
 @pytest.mark.parametrize("source", ["pressure_map", "markers", "image"])
@@ -596,11 +599,7 @@ def test_gel_shear_carries_the_held_weight(held_gel_shear):
         assert carried == pytest.approx(m * 9.81, rel=0.03), rows
     lo, hi = held_gel_shear[MASSES[0]], held_gel_shear[MASSES[-1]]
 
-    def centre_mm(sample, side):
-        P = sample.pads[side].pressure.astype(np.float64)
-        return float((P.sum(axis=0) * np.arange(P.shape[1])).sum() / P.sum()) * px_mm
-
-    moved = {s: centre_mm(hi, s) - centre_mm(lo, s) for s in SIDES}
+    moved = {s: (pressure_centre_col(hi.pads[s]) - pressure_centre_col(lo.pads[s])) * px_mm for s in SIDES}
     sheared = {s: (hi.gel_u[s][0] - lo.gel_u[s][0]) * 1e3 for s in SIDES}
     rows.append({s: (round(moved[s] * 1e3, 1), round(sheared[s] * 1e3, 1)) for s in SIDES})
     assert np.mean(list(moved.values())) == pytest.approx(np.mean(list(sheared.values())), rel=0.05), rows

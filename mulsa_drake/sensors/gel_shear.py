@@ -44,6 +44,12 @@ from pydrake.multibody.tree import (
 MAX_OMEGA_DT = 1.5
 
 
+def _check_positive(caller: str, **values: float) -> None:
+    for name, v in values.items():
+        if not (v > 0 and math.isfinite(v)):
+            raise ValueError(f"{caller}: {name} must be positive, got {v!r}")
+
+
 def gel_shear_stiffness(shear_modulus_pa: float, thickness_m: float, length_m: float,
                         width_m: float, loaded_fraction: float = 1.0) -> tuple[float, float]:
     """(k_shear N/m, k_twist N m/rad) of a gel layer of thickness H sheared over a centred
@@ -54,10 +60,8 @@ def gel_shear_stiffness(shear_modulus_pa: float, thickness_m: float, length_m: f
     beyond a stuck contact, so a held object's imprint (the peg's: 24 x 11 mm on a
     24 x 18 mm, 3 mm pad) drags nearly all of it; this is also the area over which the
     GelSight model spreads its markers' shear (mean displacement F H / (G A_image))."""
-    for name, v in (("shear_modulus_pa", shear_modulus_pa), ("thickness_m", thickness_m),
-                    ("length_m", length_m), ("width_m", width_m)):
-        if not (v > 0 and math.isfinite(v)):
-            raise ValueError(f"gel_shear_stiffness: {name} must be positive, got {v!r}")
+    _check_positive("gel_shear_stiffness", shear_modulus_pa=shear_modulus_pa, thickness_m=thickness_m,
+                    length_m=length_m, width_m=width_m)
     if not 0 < loaded_fraction <= 1:
         raise ValueError(f"gel_shear_stiffness: loaded_fraction must be in (0, 1], got {loaded_fraction!r}")
     s = math.sqrt(loaded_fraction)
@@ -106,10 +110,8 @@ def AddGelShearCompliance(plant, scene_graph, pad_geometry_id, sensing_frame: Fr
     if sensing_frame.body().index() != backing.index():
         raise ValueError(f"AddGelShearCompliance: sensing frame {sensing_frame.name()!r} is on body "
                          f"{sensing_frame.body().name()!r}, the pad on {backing.name()!r}")
-    for what, v in (("shear_stiffness", shear_stiffness), ("twist_stiffness", twist_stiffness),
-                    ("damping_time", damping_time), ("link_mass", link_mass)):
-        if not (v > 0 and math.isfinite(v)):
-            raise ValueError(f"AddGelShearCompliance: {what} must be positive, got {v!r}")
+    _check_positive("AddGelShearCompliance", shear_stiffness=shear_stiffness, twist_stiffness=twist_stiffness,
+                    damping_time=damping_time, link_mass=link_mass)
     shape = inspector.GetShape(pad_geometry_id)
     size = (shape.width(), shape.depth(), shape.height()) if isinstance(shape, Box) else (0.02,) * 3
     # The bodies' frames are S; the box's inertia is about its own axes (X_SG from the pad pose).
@@ -127,7 +129,7 @@ def AddGelShearCompliance(plant, scene_graph, pad_geometry_id, sensing_frame: Fr
                     f"AddGelShearCompliance: the {what} mode (stiffness {k:.4g}, inertia {m:.3g}) "
                     f"is too fast for the plant step {dt} s; raise link_mass above "
                     f"{link_mass * (math.sqrt(k / m) * dt / MAX_OMEGA_DT) ** 2:.3g} kg")
-    geometry_name = inspector.GetName(pad_geometry_id).split("::")[-1]
+    geometry_name = inspector.GetName(pad_geometry_id).rsplit("::", 1)[-1]
     instance = plant.AddModelInstance(name or f"{geometry_name}_gel")
     # The chain's masses are numerical (they let the plant step resolve the explicit springs);
     # a real gel weighs a few grams and its weight does not shear it, so gravity is off for them.

@@ -282,6 +282,21 @@ def _scoped_tail(name: str) -> str:
     return name.rsplit("::", 1)[-1]
 
 
+def find_pad_geometry(plant, scene_graph, body, geometry_name: str, caller: str = "find_pad_geometry"):
+    """The id of the collision geometry `geometry_name` on `body` (full SceneGraph name or its
+    last '::' component); ValueError listing the body's geometries when none or several match."""
+    inspector = scene_graph.model_inspector()
+    geometry_ids = plant.GetCollisionGeometriesForBody(body)
+    names = [inspector.GetName(g) for g in geometry_ids]
+    matches = [g for g, n in zip(geometry_ids, names, strict=True)
+               if n == geometry_name or _scoped_tail(n) == geometry_name]
+    if len(matches) != 1:
+        what = "unknown" if not matches else "ambiguous"
+        raise ValueError(f"{caller}: {what} pad geometry {geometry_name!r} on body "
+                         f"{body.name()!r}; available proximity geometries: {names}")
+    return matches[0]
+
+
 def AddGelSightSensor(builder, plant: MultibodyPlant, scene_graph, body_name_or_body,
                       geometry_name: str, sensing_frame_name: str,
                       config: GelSightConfig | None = None, name: str | None = None,
@@ -310,18 +325,11 @@ def AddGelSightSensor(builder, plant: MultibodyPlant, scene_graph, body_name_or_
         body = (plant.GetBodyByName(bname, model_instance) if model_instance is not None
                 else plant.GetBodyByName(bname))
     inspector = scene_graph.model_inspector()
-    geometry_ids = plant.GetCollisionGeometriesForBody(body)
-    names = [inspector.GetName(g) for g in geometry_ids]
-    matches = [g for g, n in zip(geometry_ids, names, strict=True)
-               if n == geometry_name or _scoped_tail(n) == geometry_name]
-    if len(matches) != 1:
-        what = "unknown" if not matches else "ambiguous"
-        raise ValueError(f"AddGelSightSensor: {what} pad geometry {geometry_name!r} on body "
-                         f"{body.name()!r}; available proximity geometries: {names}")
+    pad = find_pad_geometry(plant, scene_graph, body, geometry_name, caller="AddGelSightSensor")
     frame = _find_frame(plant, sensing_frame_name, model_instance, body.model_instance())
     config = GelSightConfig() if config is None else config
-    _check_pad_stiffness(inspector, matches[0], config, geometry_name)
-    sensor = builder.AddSystem(GelSightSensor(plant, matches[0], frame, config))
+    _check_pad_stiffness(inspector, pad, config, geometry_name)
+    sensor = builder.AddSystem(GelSightSensor(plant, pad, frame, config))
     sensor.set_name(name or f"gelsight_{sensing_frame_name}")
     builder.Connect(plant.get_contact_results_output_port(),
                     sensor.get_contact_results_input_port())
