@@ -6,6 +6,7 @@ import torch
 
 from mulsa_drake.learning import preprocess
 from mulsa_drake.learning.dataset import (
+    POSE_STD_FLOOR,
     FrameSharingBatchSampler,
     RandomBatchSampler,
     WindowConfig,
@@ -202,6 +203,12 @@ def test_normalization_stats_per_channel(tiny_ds):
     st = tiny_ds.normalization_stats()
     assert [len(st[m]["mean"]) for m in "vat"] == [3, 1, 6]
     assert all(s > 0 for m in "vat" for s in st[m]["std"])
+    # The auxiliary pose target's spread, measured on the episodes' poses; a constant
+    # component (here the tool axis) gets the floor instead of a zero std.
+    pose = np.concatenate([e.proprio["ee_pose"] for e in tiny_ds.episodes])
+    assert np.allclose(st["pose"]["mean"], pose.mean(0), atol=1e-6)
+    assert np.allclose(st["pose"]["std"][:3], np.maximum(pose[:, :3].std(0), POSE_STD_FLOOR), rtol=1e-4)
+    assert st["pose"]["std"][3:] == [POSE_STD_FLOOR] * 3
 
 
 def test_bad_inputs_raise_clear_errors(tiny_ds):

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 from mulsa_drake.learning.dataset import SharedFrames, WindowDataset
 from mulsa_drake.learning.models import (
@@ -104,6 +105,28 @@ def test_paper_size_parameter_counts(kw):
     assert count_parameters(model) == expected_params(cfg)
     if kw == dict(method="mulsa"):
         assert cfg.feature_dim == 256 and cfg.num_heads == 8 and cfg.mlp_hidden == (1024, 1024)
+
+
+def test_pose_loss_is_in_units_of_the_training_sets_std():
+    """The auxiliary pose MSE weighs each component by the training set's spread: a 1 mm
+    error where the TCP varies by 1 mm costs what a 0.01 error of the tool axis costs where
+    it varies by 0.01; the head predicts in the target's units (mean + std * output)."""
+    cfg = tiny_model_config("mulsa", "vat", aux_pose_head=True)
+    model = build_model(cfg).eval()
+    mean, std = [0.5, 0.0, 0.15, 0.0, 0.0, -1.0], [1e-3, 1e-3, 2e-2, 1e-2, 1e-2, 1e-3]
+    model.set_normalization({"pose": {"mean": mean, "std": std}, **{
+        m: {"mean": enc.norm_mean.tolist(), "std": enc.norm_std.tolist()} for m, enc in model.encoders.items()}})
+    with torch.no_grad():
+        out = model(random_inputs(cfg, 2))
+    labels, actions = torch.tensor([13, 13]), torch.zeros(2, 3, dtype=torch.long)
+    ce = F.cross_entropy(out.logits, labels)
+    for k, step in ((0, 1e-3), (3, 1e-2)):  # one std off in one component
+        target = out.pose.clone()
+        target[:, k] += step
+        loss, _ = policy_loss(out, labels, actions, pose=target, aux_pose_weight=6.0)
+        assert float(loss - ce) == pytest.approx(1.0, rel=1e-3)
+    with pytest.raises(ValueError, match="6 positive stds"):
+        model.set_normalization({"pose": {"mean": mean, "std": [0.0] * 6}})
 
 
 def test_pouring_per_dim_head_per_modality_tokens_and_pose():

@@ -3,6 +3,7 @@
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from mulsa_drake.data.recorder import episode_id, record_episode
@@ -31,6 +32,12 @@ def test_adapter_gives_episodes_with_every_stream(tiny_dataset):
     assert e.camera.shape[1:] == (52, 70, 3) and e.tactile_left.shape[1:] == (52, 70, 3)
     assert e.audio.shape == (3 * 44100,) and e.audio_rate == 44100
     assert e.action.shape == (len(e.action_times), 3) and e.proprio["ee_pose"].shape == (len(e.action_times), 6)
+    # The pose target: p_WT in m and the tool axis z_T in World, which points down in packing
+    # (a unit vector, no angle to wrap at +-pi as the downward tool's roll did).
+    pose = e.proprio["ee_pose"]
+    assert np.allclose(np.linalg.norm(pose[:, 3:], axis=1), 1.0, atol=1e-6)
+    assert np.all(pose[:, 5] < -0.99)
+    assert np.all(np.abs(pose[:, :2] - [0.5, 0.0]) < 0.05)  # the TCP above the pocket
     with pytest.raises(ValueError, match="no successful episodes"):
         load_training_episodes(tiny_dataset)  # these short episodes time out
 

@@ -11,15 +11,17 @@ from mulsa_drake.learning.episode import Episode
 
 
 def _ee_pose6(tcp_pose7: np.ndarray) -> np.ndarray:
-    """(K, 7) xyz + quaternion wxyz -> (K, 6) xyz + roll-pitch-yaw (the auxiliary pose target)."""
+    """(K, 7) p_WT xyz + quaternion wxyz -> (K, 6) p_WT (m) + the tool axis z_T in World
+    (unit vector): the auxiliary pose target. Unlike roll-pitch-yaw it has no wrap at
+    +-pi, where a downward-pointing tool's roll sits."""
     from pydrake.common.eigen_geometry import Quaternion
-    from pydrake.math import RollPitchYaw
+    from pydrake.math import RotationMatrix
 
     out = np.zeros((len(tcp_pose7), 6))
     for i, p in enumerate(tcp_pose7):
         q = np.asarray(p[3:], float)
         out[i, :3] = p[:3]
-        out[i, 3:] = RollPitchYaw(Quaternion(q / np.linalg.norm(q))).vector()
+        out[i, 3:] = RotationMatrix(Quaternion(q / np.linalg.norm(q))).matrix()[:, 2]
     return out
 
 

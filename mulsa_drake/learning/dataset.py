@@ -40,6 +40,9 @@ from mulsa_drake.learning.episode import ACTION_DIMS, TASKS, Episode, action_to_
 MODALITY_ORDER = "vat"
 MODALITY_NAMES = {"v": "vision", "a": "audio", "t": "tactile"}
 MODALITY_CHANNELS = {"v": 3, "a": 1, "t": 6}
+#: Floor of the auxiliary pose target's std (m for p_WT, unit for z_T): a component that
+#: does not vary (pouring's y) is not blown up.
+POSE_STD_FLOOR = 1e-3
 
 
 def parse_modalities(modalities: str) -> str:
@@ -457,7 +460,9 @@ class WindowDataset(torch.utils.data.Dataset):
         """Per-channel mean/std of the model inputs over this dataset's cached frames.
 
         Images are measured in [0, 1] over the centre crop; audio over the log-mel values.
-        Std is floored at 1e-2. Returns {m: {"mean": [...], "std": [...]}}.
+        Std is floored at 1e-2. Returns {m: {"mean": [...], "std": [...]}}, plus ``"pose"``
+        (the auxiliary pose target's mean/std, std floored at :data:`POSE_STD_FLOOR`) when
+        every episode has one.
         """
         stats = {}
         for m in self.modalities:
@@ -478,6 +483,10 @@ class WindowDataset(torch.utils.data.Dataset):
             mean = s1 / n
             std = (s2 / n - mean**2).clamp_min(0).sqrt().clamp_min(1e-2)
             stats[m] = {"mean": mean.tolist(), "std": std.tolist()}
+        if self.has_pose:
+            pose = np.concatenate([c.pose for c in self.caches]).astype(np.float64)
+            stats["pose"] = {"mean": pose.mean(0).tolist(),
+                             "std": np.maximum(pose.std(0), POSE_STD_FLOOR).tolist()}
         return stats
 
     # ------------------------------------------------------------ batching

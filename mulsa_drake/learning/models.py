@@ -79,7 +79,8 @@ class ModelConfig:
         attention_average_heads: return attention averaged over heads (B, T, T) instead of
             per head (B, heads, T, T).
         head: "joint" (3^d classes) or "per_dim" (d three-way heads).
-        aux_pose_head: auxiliary 6-D end-effector pose regression from the fused feature.
+        aux_pose_head: auxiliary end-effector pose regression from the fused feature (p_WT and
+            the tool axis z_T in World, standardised by the training set's mean/std).
         coord_conv: append two coordinate channels (x, y in [-1, 1]) to image inputs.
         lstm_hidden: LSTM hidden size (du_lstm).
         vision_hw, tactile_hw, audio_hw: (H, W) of one observation fed to the model.
@@ -369,11 +370,13 @@ def _mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int, dropout: float) -> 
 class PolicyOutput:
     """logits: (B, 3^d) joint or (B, d, 3) per_dim; attention: (B, heads, T, T) (or
     (B, T, T) if averaged; rows are queries, columns keys) for mulsa, else None;
-    pose: (B, 6) with the auxiliary head, else None."""
+    pose: (B, 6) with the auxiliary head (in the target's units: p_WT in m, z_T in World),
+    else None; pose_std: (6,) the training set's pose std, which scales the pose loss."""
 
     logits: torch.Tensor
     attention: torch.Tensor | None = None
     pose: torch.Tensor | None = None
+    pose_std: torch.Tensor | None = None
 
     def __iter__(self):  # allows ``logits, attention = model(x)[:2]``-style unpacking
         return iter((self.logits, self.attention))
@@ -429,10 +432,22 @@ class PolicyNet(nn.Module):
         out_dim = c.num_classes if c.head == "joint" else 3 * c.action_dims
         self.head = _mlp(fused_dim, c.mlp_hidden, out_dim, c.dropout)
         self.pose_head = _mlp(fused_dim, (256,), 6, 0.0) if c.aux_pose_head else None
+        if self.pose_head is not None:  # the head predicts the standardised pose
+            self.register_buffer("pose_mean", torch.zeros(6))
+            self.register_buffer("pose_std", torch.ones(6))
 
     # -------------------------------------------------------------- normalisation
     def set_normalization(self, stats: Mapping[str, Mapping[str, list[float]]]) -> None:
-        """Per-channel input mean/std for each modality of the model."""
+        """Per-channel input mean/std for each modality of the model, and (key ``"pose"``,
+        with the auxiliary head) the pose target's mean/std."""
+        if self.pose_head is not None and "pose" in stats:
+            mean = torch.as_tensor(stats["pose"]["mean"], dtype=torch.float32)
+            std = torch.as_tensor(stats["pose"]["std"], dtype=torch.float32)
+            if mean.shape != (6,) or std.shape != (6,) or torch.any(std <= 0):
+                raise ValueError(f"pose stats need 6 means and 6 positive stds, got {mean.tolist()}, "
+                                 f"{std.tolist()}")
+            self.pose_mean.copy_(mean)
+            self.pose_std.copy_(std)
         for m, enc in self.encoders.items():
             if m not in stats:
                 raise ValueError(f"normalisation stats lack modality {m!r}")
@@ -526,8 +541,10 @@ class PolicyNet(nn.Module):
         logits = self.head(fused)
         if c.head == "per_dim":
             logits = logits.view(b, c.action_dims, 3)
-        pose = self.pose_head(fused) if self.pose_head is not None else None
-        return PolicyOutput(logits, attn, pose)
+        if self.pose_head is None:
+            return PolicyOutput(logits, attn)
+        pose = self.pose_head(fused) * self.pose_std + self.pose_mean
+        return PolicyOutput(logits, attn, pose, self.pose_std)
 
     def forward(self, inputs: Mapping[str, torch.Tensor | SharedFrames]) -> PolicyOutput:
         return self.fuse(self.encode_inputs(inputs))
@@ -577,7 +594,8 @@ def policy_loss(out: PolicyOutput, labels: torch.Tensor, actions: torch.Tensor, 
     """(loss, number of windows whose full action was predicted correctly).
 
     Cross-entropy over the joint classes, or the mean over axes of per-axis cross-entropy
-    (``per_dim``); plus ``aux_pose_weight`` * MSE of the pose head if present.
+    (``per_dim``); plus ``aux_pose_weight`` * MSE of the pose head if present, in units of
+    the training set's pose std (each of the 6 components weighs alike).
     ``sample_weights`` (B,) weight each window's cross-entropy (weighted mean; None: all 1).
     """
     def ce(logits, target, weight):
@@ -599,7 +617,8 @@ def policy_loss(out: PolicyOutput, labels: torch.Tensor, actions: torch.Tensor, 
         if pose is None:
             raise ValueError("model has an auxiliary pose head but the batch has no pose "
                              "targets (episodes need proprio['ee_pose'])")
-        loss = loss + aux_pose_weight * F.mse_loss(out.pose, pose)
+        scale = out.pose_std if out.pose_std is not None else 1.0
+        loss = loss + aux_pose_weight * F.mse_loss(out.pose / scale, pose / scale)
     correct = (out.class_index() == labels).sum()
     return loss, correct
 
