@@ -201,6 +201,10 @@ def _add_evaluate_parser(sub) -> None:
     ev.add_argument("--scenario", type=Path, default=None, help="scenario YAML (see diagrams/)")
     ev.add_argument("--seed-offset", type=_seed, default=100000, help="first trial seed (default 100000)")
     ev.add_argument("--no-cache", action="store_true", help="re-encode every window (no embedding cache)")
+    ev.add_argument("--alignment", choices=["auto", "scripted", "none"], default="auto",
+                    help="packing: 'scripted' aligns every policy with the heuristic visual alignment "
+                         "before handing over at the approach (isolates the contact phase); 'auto' "
+                         "(default) does so only for policies without vision (the paper's A+T)")
     ev.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -453,7 +457,8 @@ def cmd_evaluate(args) -> int:
         out = args.out or Path("results") / f"{args.task}_{args.checkpoint.name}"
         report = evaluate(args.checkpoint, base, conditions, args.trials_per_base, out, workers=args.workers,
                           seed_offset=args.seed_offset, videos=args.videos, replays=args.replays,
-                          progress=not args.no_progress, use_cache=not args.no_cache)
+                          progress=not args.no_progress, use_cache=not args.no_cache,
+                          alignment=args.alignment)
     except (ConfigError, ValueError) as e:
         raise CliError(str(e)) from None
     print(report.table)

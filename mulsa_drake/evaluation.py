@@ -78,6 +78,7 @@ class EvaluationReport:
     table: str = ""
     files: list = field(default_factory=list)
     wall_time: float = 0.0
+    alignment: str = "none"  # packing: "scripted" when the heuristic visual alignment ran first
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
@@ -277,7 +278,7 @@ def plan_evaluation(checkpoint, base: Scenario, conditions: list[str], trials_pe
     """Checks the input (bad values raise :class:`EvaluationError` before any worker starts),
     creates ``out`` and lists the trials (see the module docstring)."""
     from mulsa_drake.learning.checkpoint import load_checkpoint, read_meta
-    from mulsa_drake.policy_system import resolve_checkpoint_path
+    from mulsa_drake.policy_system import resolve_alignment, resolve_checkpoint_path
 
     if trials_per_condition < 1:
         raise EvaluationError(f"trials per condition must be >= 1, got {trials_per_condition}")
@@ -293,6 +294,10 @@ def plan_evaluation(checkpoint, base: Scenario, conditions: list[str], trials_pe
                               f"not {base.task!r}")
     if meta.get("window_config") is None:
         raise EvaluationError(f"checkpoint {str(checkpoint)!r} has no window_config")
+    try:
+        alignment = resolve_alignment(alignment, base.task, meta["model_config"]["modalities"])
+    except ValueError as e:
+        raise EvaluationError(str(e)) from None
     scenarios = {c: scenario_for(base, c) for c in conditions}
     # Build one policy here first: a bad checkpoint / station pairing fails before any worker.
     load_checkpoint(ck)
@@ -360,7 +365,7 @@ def _finish(plan: EvaluationPlan, results: list[TrialResult], wall_time: float) 
     order = {c: i for i, c in enumerate(plan.conditions)}
     results = sorted(results, key=lambda r: (order[r.condition], r.seed))
     report = EvaluationReport(out=str(plan.out), task=plan.task, method=plan.method, trials=results,
-                              wall_time=wall_time)
+                              wall_time=wall_time, alignment=plan.policy_kw["alignment"])
     report.table = format_table(plan.task, plan.method, results, plan.conditions)
     report.files = write_results(plan.out, report, plan.meta)
     return report
@@ -390,7 +395,7 @@ def write_results(outp: Path, report: EvaluationReport, meta: dict) -> list[str]
         w.writerow([r[k] for k in fields] + [r["metric"].get(k, "") for k in extra])
     files.append(write_text_atomic(outp / "trials.csv", buf.getvalue()))
     summary = {"task": report.task, "method": report.method, "checkpoint_config": meta["model_config"],
-               "trials": rows, "wall_time": report.wall_time}
+               "alignment": report.alignment, "trials": rows, "wall_time": report.wall_time}
     files.append(write_text_atomic(outp / "trials.json", json.dumps(summary, indent=1)))
     files.append(write_text_atomic(outp / "results.md", report.table))
     fig_trial = next((r for r in report.trials if r.success), report.trials[0] if report.trials else None)

@@ -101,6 +101,18 @@ def resolve_checkpoint_path(path) -> str:
     return p
 
 
+def resolve_alignment(alignment: str, task: str, modalities: str) -> str:
+    """"scripted" or "none" for a policy of ``task`` reading ``modalities`` (see the module
+    docstring: "auto" scripts the alignment of packing policies without vision)."""
+    if alignment not in ALIGNMENTS:
+        raise ValueError(f"unknown alignment {alignment!r}; allowed: {', '.join(ALIGNMENTS)}")
+    if alignment == "auto":
+        alignment = "scripted" if (task == "packing" and "v" not in modalities) else "none"
+    if alignment == "scripted" and task != "packing":
+        raise ValueError("alignment='scripted' exists for packing only")
+    return alignment
+
+
 class FusionPolicySystem(LeafSystem):
     """A trained fusion policy as a 10 Hz Drake system (see the module docstring)."""
 
@@ -114,13 +126,7 @@ class FusionPolicySystem(LeafSystem):
             raise ValueError(f"checkpoint is a {cfg.task!r} policy but the station runs task {sc.task!r}")
         if ck.window_config is None:
             raise ValueError("checkpoint has no window_config: cannot rebuild its preprocessing")
-        if alignment not in ALIGNMENTS:
-            raise ValueError(f"unknown alignment {alignment!r}; allowed: {', '.join(ALIGNMENTS)}")
-        if alignment == "auto":
-            alignment = "scripted" if (cfg.task == "packing" and "v" not in cfg.modalities) else "none"
-        if alignment == "scripted" and cfg.task != "packing":
-            raise ValueError("alignment='scripted' exists for packing only")
-        self.alignment = alignment
+        self.alignment = resolve_alignment(alignment, cfg.task, cfg.modalities)
         self.modalities = cfg.modalities
         need = {"v": ("camera", "camera.enabled"), "t": ("gelsight_left", "gelsight.enabled"),
                 "a": ("microphone", "microphone.enabled")}

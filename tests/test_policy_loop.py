@@ -182,6 +182,15 @@ def test_evaluate_cli_end_to_end(ckpt, tmp_path):
     assert (out / "replays" / "back_flat_s100000.html").is_file()
     trace = json.loads((out / "traces" / "left_flat_s100000.json").read_text())
     assert len(trace["attention"]) == len(trace["time"]) == 8
+    assert json.loads((out / "trials.json").read_text())["alignment"] == "none"  # a policy with vision
+    # --alignment scripted: the heuristic visual alignment first, for any packing policy; the
+    # protocol is written with the trials.
+    out2 = tmp_path / "res_scripted"
+    r = _cli("--task", "packing", "--checkpoint", str(ckpt), "--trials-per-base", "1", "--bases", "back_flat",
+             "--workers", "1", "--out", str(out2), "--scenario", str(scen), "--alignment", "scripted",
+             "--no-progress")
+    assert r.returncode == 0, r.stderr
+    assert json.loads((out2 / "trials.json").read_text())["alignment"] == "scripted"
 
 
 def test_evaluate_bad_input(ckpt, tmp_path):
@@ -191,6 +200,8 @@ def test_evaluate_bad_input(ckpt, tmp_path):
         (["--task", "packing", "--checkpoint", str(tmp_path / "pour")], "is a 'pouring' policy, not 'packing'"),
         (["--task", "packing", "--checkpoint", str(ckpt), "--trials-per-base", "0"], "positive integer"),
         (["--task", "packing", "--checkpoint", str(ckpt), "--bases", "round"], "unknown base 'round'"),
+        (["--task", "pouring", "--checkpoint", str(tmp_path / "pour"), "--alignment", "scripted"],
+         "alignment='scripted' exists for packing only"),
     ]
     try:
         check_task_supported("pouring")
