@@ -37,7 +37,8 @@ groups for the outputs. The model itself is constant (eval mode, never trained h
 
 Alignment. ``alignment="scripted"`` runs a heuristic visual alignment first: the scripted
 expert's ALIGN rule (``ScriptedPackingPolicy``: step x/y towards the opening's centre while
-|error| > 0.6 step, descend while the object's tip is > 8 mm above the rim) on
+|error| > ``tasks.packing.ALIGN_TOLERANCE`` (1 mm, the expert's dead band), descend while the
+object's tip is > 8 mm above the rim) on
 ``panda.tcp_pose_measured``, then hands over to the learned policy for good. The model
 still sees every tick (its history must cover the alignment). ``alignment="auto"``
 (default) picks "scripted" for packing checkpoints without vision (the paper's A+T
@@ -164,15 +165,17 @@ class FusionPolicySystem(LeafSystem):
             self._ports["audio"] = self.DeclareVectorInputPort("microphone.audio_buffer", n)
             self._ports["count"] = self.DeclareVectorInputPort("microphone.sample_count", 1)
             self.audio_rate = int(round(sc.microphone.sensor.sample_rate))
-        if alignment == "scripted":
+        if self.alignment == "scripted":
             self._ports["tcp"] = self.DeclareAbstractInputPort(
                 "panda.tcp_pose_measured", AbstractValue.Make(RigidTransform()))
-            from mulsa_drake.tasks.packing import pocket_centre_W
+            from mulsa_drake.tasks.packing import ALIGN_TOLERANCE, pocket_centre_W
 
             scene = station.scene
             self._p_target = pocket_centre_W(scene)
             self._p_TTip = scene.X_TO @ np.array([0.0, 0.0, scene.object_half_length])
-            self._step = float(sc.packing.step)
+            # The expert's dead band: with 0.3 mm (0.6 step) the lagging arm circled the
+            # target for good in 5 of 20 trials per method and never handed over.
+            self._align_tolerance = ALIGN_TOLERANCE
             self._clearance = 0.008  # ScriptedPackingPolicy's approach_clearance
 
         # State and outputs.
@@ -228,7 +231,7 @@ class FusionPolicySystem(LeafSystem):
         X_WT = self._ports["tcp"].Eval(context)
         err = self._p_target[:2] - X_WT.translation()[:2]
         a = np.zeros(self.space.dim)
-        a[:2] = np.where(np.abs(err) > 0.6 * self._step, np.sign(err), 0.0)
+        a[:2] = np.where(np.abs(err) > self._align_tolerance, np.sign(err), 0.0)
         if not a[:2].any():
             return None
         if (X_WT @ self._p_TTip)[2] - self._p_target[2] > self._clearance:

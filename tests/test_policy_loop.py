@@ -23,6 +23,7 @@ from mulsa_drake.policies import ActionSequencePolicy, ExpertLabelledPolicy
 from mulsa_drake.policy_system import FusionPolicySystem
 from mulsa_drake.station import build_station
 from mulsa_drake.tasks.common import EpisodeLoop
+from mulsa_drake.tasks.packing import ALIGN_TOLERANCE
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
 from test_data import small_scenario  # noqa: E402
@@ -81,6 +82,9 @@ def test_audio_touch_checkpoint_aligns_with_the_scripted_rule(tmp_path):
     _tiny_checkpoint(tmp_path / "at", modalities="at")
     sc = small_scenario(time_limit=0.5)
     sc.camera.enabled = False
+    # Long enough to align from seed 5's start at one step per tick, plus 1 s.
+    start = task_for(sc).start_pose(build_station(sc.validate()), 5)[1]["start_offset_xy"]
+    sc.packing.time_limit = round(0.1 * np.ceil(max(map(abs, start)) / sc.packing.step) + 1.0, 1)
     st = build_station(sc.validate())
     pol = FusionPolicySystem(tmp_path / "at", st)
     assert pol.alignment == "scripted"
@@ -89,11 +93,15 @@ def test_audio_touch_checkpoint_aligns_with_the_scripted_rule(tmp_path):
     acts = []
     loop.run(5, on_tick=lambda r: acts.append((np.array(pol.GetOutputPort("action").Eval(pol.GetMyContextFromRoot(r))),
                                               pol.memory(pol.GetMyContextFromRoot(r)).aligning)))
-    start = task_for(sc).start_pose(st, 5)[1]["start_offset_xy"]
     a0, aligning = acts[0]
     assert aligning
-    expected_xy = [-np.sign(v) if abs(v) > 0.6 * sc.packing.step else 0 for v in start]
+    expected_xy = [-np.sign(v) if abs(v) > ALIGN_TOLERANCE else 0 for v in start]
     assert list(a0[:2]) == expected_xy
+    # It hands over once within the expert's 1 mm dead band (with 0.3 mm the lagging arm
+    # circled the target and never handed over), here within the time limit.
+    aligned = [i for i, (_, al) in enumerate(acts) if not al]
+    assert aligned, "the scripted alignment never handed over"
+    assert all(not al for _, al in acts[aligned[0]:])  # for good
     with pytest.raises(ValueError, match="'pouring' policy"):
         _tiny_checkpoint(tmp_path / "po", task="pouring")
         FusionPolicySystem(tmp_path / "po", st)
