@@ -100,6 +100,9 @@ class ReproducePreset:
     train_quick: bool = False  # start from make_train_config's quick config
     train: dict = field(default_factory=dict)
     packing_time_limit: float | None = None  # s; evaluation trials only (None: the scenario's)
+    # Packing trials: "auto" (the paper's protocol: the scripted visual alignment for A+T only)
+    # or "scripted" (every method aligns with it first, then its learned policy takes over).
+    packing_alignment: str = "auto"
     pouring_time_limit: float | None = None
     videos: int = 1  # sensor videos of the first trials of MulSA (V+A+T)
     replays: int = 1  # Meshcat HTML replays of the first trials of MulSA (V+A+T)
@@ -107,6 +110,10 @@ class ReproducePreset:
     # though the expert did not finish.
     demo_time_limit: float | None = None
     keep_failed: bool = False
+
+    def __post_init__(self) -> None:
+        if self.packing_alignment not in ("auto", "scripted"):
+            raise ReproduceError(f"packing_alignment must be 'auto' or 'scripted', got {self.packing_alignment!r}")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -119,7 +126,7 @@ PRESETS: dict[str, ReproducePreset] = {
                      "ResNet-18, camera frames 64 x 48 (no crop jitter), tactile 70 x 52 cropped to "
                      "64 x 48, D = 64, MLP (256, 256), 8 epochs, 20 pouring demonstrations (10 per "
                      "initial mass; the paper has 5), 5 closed-loop trials per packing base and 4 per "
-                     "initial mass, no Table 2"),
+                     "initial mass, packing trials aligned by the scripted visual alignment, no Table 2"),
         # With 3 trials per condition a base's 95 % Wilson interval at 2 of 3 is [0.21, 0.94]:
         # the findings' differences of 0.25 were left to chance. 5 and 4 fit the budget.
         real_objects=False, packing_trials_per_base=5, pouring_trials_per_mass=4, train_quick=True,
@@ -128,7 +135,12 @@ PRESETS: dict[str, ReproducePreset] = {
         pouring_demos=20,
         train=dict(encoder="small_cnn", epochs=8, lr=1e-3, early_stopping_patience=None, val_fraction=0.1,
                    num_threads=2, coord_conv=True),
-        packing_time_limit=30.0, videos=1, replays=1),
+        packing_time_limit=30.0, videos=1, replays=1,
+        # The small policies' learned alignment ends 7-11 mm (median) off the pocket and decides
+        # trials by their start; aligned by the heuristic (the paper's A+T protocol) the
+        # methods are compared where the paper's findings lie, at the contact (docs/reproduce.md,
+        # session 11).
+        packing_alignment="scripted"),
     "cpu": ReproducePreset(
         name="cpu",
         description=("a fuller CPU run (a few hours on 2 cores): small conv encoders on the paper's "
@@ -368,7 +380,8 @@ def evaluate_all(task: str, methods: list[str], out: Path, preset: ReproducePres
                 continue
         media = m == "mulsa_vat"
         plans[m] = plan_evaluation(out / "runs" / task / m, _eval_scenario(task, base, preset), conds, n, out_of[m],
-                                   videos=preset.videos if media else 0, replays=preset.replays if media else 0)
+                                   videos=preset.videos if media else 0, replays=preset.replays if media else 0,
+                                   alignment=preset.packing_alignment if task == "packing" else "auto")
     by_out = {str(p.out): m for m, p in plans.items()}
 
     def reported(rep):
@@ -621,6 +634,11 @@ def write_report(out: Path, preset: ReproducePreset, report: ReproduceReport) ->
              f"pouring; trials: {preset.packing_trials_per_base} per base, {preset.pouring_trials_per_mass} "
              f"per initial mass (seeds from 100000, disjoint from the demonstrations; pouring test trials "
              f"with the fixed cup shifted). drake {version('drake')}, torch {version('torch')}.", "",
+             "Packing trials: every method first aligns with the scripted visual alignment (the "
+             "paper's A+T protocol), then its learned policy takes over for the contact and the "
+             "insertion." if preset.packing_alignment == "scripted" else
+             "Packing trials: each method aligns with its own learned policy (A+T, without vision, "
+             "with the scripted visual alignment, as in the paper).", "",
              format_tables(report.results), "## The paper's qualitative findings, checked", ""]
     for text, holds, evidence in report.findings:
         mark = "holds" if holds else ("not run" if holds is None else "does NOT hold")

@@ -45,6 +45,11 @@ def test_toy_reproduction_writes_the_report(toy_run):
     assert "Table 3" in text and "(1.06 +- 0.83)" in text and "(20.87)" in text
     assert "Table 2" not in text  # the quick presets skip the real-object box
     assert "## The paper's qualitative findings, checked" in text
+    # The quick presets align every packing policy with the scripted visual alignment first.
+    assert "every method first aligns with the scripted visual alignment" in text
+    for m in ("mulsa_vat", "mulsa_v"):
+        assert json.loads((out / "eval" / "packing" / m / "trials.json").read_text())["alignment"] == "scripted"
+        assert json.loads((out / "eval" / "pouring" / m / "trials.json").read_text())["alignment"] == "none"
     assert len(rep.findings) == 4 and all(isinstance(h, bool) for _, h, _ in rep.findings)
     for f in ("figures/packing_methods.png", "figures/pouring_methods.png", "figures/fig5_packing.png"):
         assert (out / f).stat().st_size > 2000, f
@@ -96,6 +101,8 @@ def test_bad_input_is_refused(tmp_path):
         args = dict(task="packing", preset="quick", out=tmp_path / "r") | kw
         with pytest.raises(ReproduceError, match=frag):
             reproduce(args.pop("task"), args.pop("preset"), args.pop("out"), **args)
+    with pytest.raises(ReproduceError, match="packing_alignment must be 'auto' or 'scripted', got 'sideways'"):
+        dataclasses.replace(PRESETS["quick"], packing_alignment="sideways")
     r = subprocess.run([sys.executable, "-m", "mulsa_drake.cli", "reproduce", "--task", "packing", "--quick",
                         "--methods", "nope", "--out", str(tmp_path / "r")], capture_output=True, text=True)
     assert r.returncode == 2 and "invalid choice: 'nope'" in r.stderr
