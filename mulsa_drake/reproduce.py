@@ -136,7 +136,7 @@ PRESETS: dict[str, ReproducePreset] = {
         train=dict(encoder="small_cnn", epochs=8, lr=1e-3, early_stopping_patience=None, val_fraction=0.1,
                    num_threads=2, coord_conv=True),
         packing_time_limit=30.0, videos=1, replays=1,
-        # The small policies' learned alignment ends 7-11 mm (median) off the pocket and decides
+        # The small policies' learned alignment ends 7-13 mm (median) off the pocket and decides
         # trials by their start; aligned by the heuristic (the paper's A+T protocol) the
         # methods are compared where the paper's findings lie, at the contact (docs/reproduce.md,
         # session 11).
