@@ -82,10 +82,11 @@ def test_audio_touch_checkpoint_aligns_with_the_scripted_rule(tmp_path):
     _tiny_checkpoint(tmp_path / "at", modalities="at")
     sc = small_scenario(time_limit=0.5)
     sc.camera.enabled = False
-    # Long enough to align from seed 5's start at one step per tick, plus 1 s.
-    start = task_for(sc).start_pose(build_station(sc.validate()), 5)[1]["start_offset_xy"]
-    sc.packing.time_limit = round(0.1 * np.ceil(max(map(abs, start)) / sc.packing.step) + 1.0, 1)
     st = build_station(sc.validate())
+    # Long enough to align from seed 5's start at one step per tick, plus 1 s (the task reads
+    # the limit; the station does not depend on it).
+    start = task_for(sc).start_pose(st, 5)[1]["start_offset_xy"]
+    sc.packing.time_limit = round(0.1 * np.ceil(max(map(abs, start)) / sc.packing.step) + 1.0, 1)
     pol = FusionPolicySystem(tmp_path / "at", st)
     assert pol.alignment == "scripted"
     assert "panda.tcp_pose_measured" in [pol.get_input_port(i).get_name() for i in range(pol.num_input_ports())]
