@@ -204,7 +204,9 @@ def _add_evaluate_parser(sub) -> None:
     ev.add_argument("--alignment", choices=["auto", "scripted", "none"], default="auto",
                     help="packing: 'scripted' aligns every policy with the heuristic visual alignment "
                          "before handing over at the approach (isolates the contact phase); 'auto' "
-                         "(default) does so only for policies without vision (the paper's A+T)")
+                         "(default) does so only for policies without vision (the paper's A+T). "
+                         "pouring: 'scripted' aims the stream with the expert's rule (x) all trial "
+                         "long, the policy tilts; 'auto' = 'none'")
     ev.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 

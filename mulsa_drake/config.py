@@ -220,6 +220,11 @@ class PouringParams:
     # Test trials: the fixed cup (with its scale) shifted along W x by +-U(range) m.
     test_trial: bool = False
     test_shift_range: list[float] = field(default_factory=lambda: [0.005, 0.015])
+    # Other episodes (demonstrations): the fixed cup placed at U(-jitter, jitter) m along W x
+    # from its training position, as a person puts it back after emptying it between
+    # demonstrations (0: exactly the same place every time, which a simulation, unlike a
+    # lab, can do: policies then learn the absolute position and miss a shifted test cup).
+    placement_jitter: float = 0.0
     # Electronic scale under the fixed cup: first-order lag and display resolution.
     scale_lag: float = 0.4  # s, time constant
     scale_resolution: float = 0.1  # g
@@ -262,6 +267,8 @@ class PouringParams:
             r = getattr(self, name)
             if len(r) != 2 or not (lo <= r[0] <= r[1] <= hi):
                 raise ConfigError(f"pouring.{name}={r!r} must be [low, high] with {lo} <= low <= high <= {hi}")
+        if not (isinstance(self.placement_jitter, (int, float)) and 0.0 <= self.placement_jitter <= 0.03):
+            raise ConfigError(f"pouring.placement_jitter={self.placement_jitter!r} m must be in [0, 0.03]")
         if self.return_margin_deg < 0:
             raise ConfigError(f"pouring.return_margin_deg={self.return_margin_deg!r} must be >= 0")
         self.beads.validate()

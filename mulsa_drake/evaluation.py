@@ -9,7 +9,7 @@ process and condition, reused across trials), and writes into ``out``. It is
 checkpoints' plans in one pool (``mulsa reproduce`` evaluates all methods that way). Files:
 
 * ``trials.csv`` / ``trials.json``: condition, seed, success, reason, duration (wall s),
-  sim_time (s) (+ the task metric, e.g. pouring's ``error_g``);
+  sim_time (s) (+ the task metric, e.g. pouring's ``poured_g``, ``error_g``, ``spilled_g``);
 * ``results.md``: the paper's table layout (Table 1 per base + average, Table 2 the
   real-object box; success rates with 95 % Wilson intervals), or Table 3 for pouring
   (mean +- std |poured - 40 g| per initial mass + average);
@@ -61,7 +61,7 @@ class TrialResult:
     reason: str
     duration: float  # wall-clock s
     sim_time: float  # simulated s
-    metric: dict = field(default_factory=dict)  # task metric (pouring: poured_g, error_g)
+    metric: dict = field(default_factory=dict)  # task metric (pouring: poured_g, error_g, spilled_g)
     files: list = field(default_factory=list)
 
     @property
@@ -186,7 +186,12 @@ def task_metric(task: str, outcome) -> dict:
     poured = info.get("poured_g")
     if poured is None:
         return {}
-    return {"poured_g": float(poured), "error_g": abs(float(poured) - POURING_TARGET_G)}
+    out = {"poured_g": float(poured), "error_g": abs(float(poured) - POURING_TARGET_G)}
+    # What missed the fixed cup (an aiming error: the stream did not follow the shifted cup),
+    # apart from when the pour stopped (timing: poured_g - 40 g with nothing spilled).
+    if info.get("spilled_g") is not None:
+        out["spilled_g"] = float(info["spilled_g"])
+    return out
 
 
 # ------------------------------------------------------------------ worker side

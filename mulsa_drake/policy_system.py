@@ -12,7 +12,8 @@ wires them), only those the checkpoint's modalities need:
   ``camera.rgb_image``                                   (v)
   ``gelsight_left.tactile_image``, ``gelsight_right.tactile_image``   (t)
   ``microphone.audio_buffer``, ``microphone.sample_count``            (a)
-  ``panda.tcp_pose_measured``   (only with the scripted alignment phase)
+  ``panda.tcp_pose_measured``   (only with the scripted alignment phase, packing)
+  ``plant.body_poses``          (only with the scripted aiming, pouring)
 
 Output ports (constant between ticks, from the Context's discrete state):
 
@@ -40,7 +41,11 @@ expert's ALIGN rule (``ScriptedPackingPolicy``: step x/y towards the opening's c
 |error| > ``tasks.packing.ALIGN_TOLERANCE`` (1 mm, the expert's dead band), descend while the
 object's tip is > 8 mm above the rim) on
 ``panda.tcp_pose_measured``, then hands over to the learned policy for good. The model
-still sees every tick (its history must cover the alignment). ``alignment="auto"``
+still sees every tick (its history must cover the alignment). In pouring,
+``alignment="scripted"`` aims the stream by the scripted expert's rule for the whole
+episode (``tasks.pouring.stream_aim_error``: x steps until the stream's crossing of the
+fixed cup's rim is over the cup's centre, from ``plant.body_poses``) while the learned
+policy decides the tilt (phi): when to pour and when to stop. ``alignment="auto"``
 (default) picks "scripted" for packing checkpoints without vision (the paper's A+T
 ablation) and "none" otherwise.
 """
@@ -109,8 +114,8 @@ def resolve_alignment(alignment: str, task: str, modalities: str) -> str:
         raise ValueError(f"unknown alignment {alignment!r}; allowed: {', '.join(ALIGNMENTS)}")
     if alignment == "auto":
         alignment = "scripted" if (task == "packing" and "v" not in modalities) else "none"
-    if alignment == "scripted" and task != "packing":
-        raise ValueError("alignment='scripted' exists for packing only")
+    if alignment == "scripted" and task not in ("packing", "pouring"):
+        raise ValueError(f"alignment='scripted' exists for packing and pouring, not {task!r}")
     return alignment
 
 
@@ -165,7 +170,12 @@ class FusionPolicySystem(LeafSystem):
             self._ports["audio"] = self.DeclareVectorInputPort("microphone.audio_buffer", n)
             self._ports["count"] = self.DeclareVectorInputPort("microphone.sample_count", 1)
             self.audio_rate = int(round(sc.microphone.sensor.sample_rate))
-        if self.alignment == "scripted":
+        if self.alignment == "scripted" and cfg.task == "pouring":
+            self._ports["poses"] = self.DeclareAbstractInputPort(
+                "plant.body_poses", AbstractValue.Make([RigidTransform()]))
+            self._held = int(station.scene.object_body.index())
+            self._fixed = int(station.scene.fixed_body.index())
+        elif self.alignment == "scripted":
             self._ports["tcp"] = self.DeclareAbstractInputPort(
                 "panda.tcp_pose_measured", AbstractValue.Make(RigidTransform()))
             from mulsa_drake.tasks.packing import ALIGN_TOLERANCE, pocket_centre_W
@@ -194,7 +204,7 @@ class FusionPolicySystem(LeafSystem):
     # ------------------------------------------------------------------ episode state
     def _initial_memory(self) -> PolicyMemory:
         hist = {m: [] for m in self.modalities}
-        return PolicyMemory(history=hist, aligning=self.alignment == "scripted")
+        return PolicyMemory(history=hist, aligning=self.alignment == "scripted" and self.model_config.task == "packing")
 
     def reset(self, context, seed: int = 0) -> None:
         """New episode: empty history, alignment phase (if any), zero outputs. The policy is
@@ -238,6 +248,13 @@ class FusionPolicySystem(LeafSystem):
             a[2] = -1
         return a
 
+    def _aim_x(self, context) -> float:
+        """Pouring's scripted aiming: the expert's x action for the stream (no vision noise)."""
+        from mulsa_drake.tasks.pouring import aim_action, stream_aim_error
+
+        poses = self._ports["poses"].Eval(context)
+        return aim_action(stream_aim_error(poses[self._held], poses[self._fixed]), self.space.step_plus[0])
+
     def _update(self, context, state) -> None:
         mem = self.memory(context)
         k = int(round((context.get_time() - self.offset_s) * self.rate_hz))
@@ -272,6 +289,8 @@ class FusionPolicySystem(LeafSystem):
                 aligning = False  # aligned: the learned policy takes over from this tick on
             else:
                 action = a
+        if "poses" in self._ports:
+            action[0] = self._aim_x(context)
         new = PolicyMemory(stream.get_history(), pre.tactile_reference, aligning, mem.steps + 1, t_k,
                            mem.encoder_calls + stream.encoder_calls)
         state.get_mutable_abstract_state(int(self._mem)).set_value(new)

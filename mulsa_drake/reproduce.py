@@ -103,6 +103,12 @@ class ReproducePreset:
     # Packing trials: "auto" (the paper's protocol: the scripted visual alignment for A+T only)
     # or "scripted" (every method aligns with it first, then its learned policy takes over).
     packing_alignment: str = "auto"
+    # Pouring trials: "auto" (the paper's protocol: each policy aims and tilts by itself) or
+    # "scripted" (the expert's aiming rule moves x all trial long; the learned policy tilts).
+    pouring_alignment: str = "auto"
+    # Pouring demonstrations: the fixed cup re-placed within +- this many m along x per
+    # demonstration (PouringParams.placement_jitter; the test trials' shift is separate).
+    pouring_placement_jitter: float = 0.0
     pouring_time_limit: float | None = None
     videos: int = 1  # sensor videos of the first trials of MulSA (V+A+T)
     replays: int = 1  # Meshcat HTML replays of the first trials of MulSA (V+A+T)
@@ -114,6 +120,11 @@ class ReproducePreset:
     def __post_init__(self) -> None:
         if self.packing_alignment not in ("auto", "scripted"):
             raise ReproduceError(f"packing_alignment must be 'auto' or 'scripted', got {self.packing_alignment!r}")
+        if self.pouring_alignment not in ("auto", "scripted"):
+            raise ReproduceError(f"pouring_alignment must be 'auto' or 'scripted', got {self.pouring_alignment!r}")
+        j = self.pouring_placement_jitter
+        if not (isinstance(j, (int, float)) and 0.0 <= j <= 0.03):
+            raise ReproduceError(f"pouring_placement_jitter must be in [0, 0.03] m, got {j!r}")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -126,7 +137,8 @@ PRESETS: dict[str, ReproducePreset] = {
                      "ResNet-18, camera frames 64 x 48 (no crop jitter), tactile 70 x 52 cropped to "
                      "64 x 48, D = 64, MLP (256, 256), 8 epochs, 20 pouring demonstrations (10 per "
                      "initial mass; the paper has 5), 5 closed-loop trials per packing base and 4 per "
-                     "initial mass, packing trials aligned by the scripted visual alignment, no Table 2"),
+                     "initial mass, packing trials aligned by the scripted visual alignment, the fixed "
+                     "cup re-placed within +-10 mm between pouring demonstrations, no Table 2"),
         # With 3 trials per condition a base's 95 % Wilson interval at 2 of 3 is [0.21, 0.94]:
         # the findings' differences of 0.25 were left to chance. 5 and 4 fit the budget.
         real_objects=False, packing_trials_per_base=5, pouring_trials_per_mass=4, train_quick=True,
@@ -140,7 +152,12 @@ PRESETS: dict[str, ReproducePreset] = {
         # trials by their start; aligned by the heuristic (the paper's A+T protocol) the
         # methods are compared where the paper's findings lie, at the contact (docs/reproduce.md,
         # session 11).
-        packing_alignment="scripted"),
+        packing_alignment="scripted",
+        # With the fixed cup in exactly one place in all 20 demonstrations the small policies
+        # learned its absolute position: on a test cup shifted +9.5 mm they stopped where the
+        # training cup was and 5-8 g missed it at 60 g (session 12). People re-place the cup
+        # after emptying it; +-10 mm here.
+        pouring_placement_jitter=0.015),
     "cpu": ReproducePreset(
         name="cpu",
         description=("a fuller CPU run (a few hours on 2 cores): small conv encoders on the paper's "
@@ -259,6 +276,8 @@ def collect_stage(task: str, out: Path, preset: ReproducePreset, base: Scenario 
     sc = _scenario(task, base)
     if preset.demo_time_limit is not None:
         (sc.pouring if sc.task == "pouring" else sc.packing).time_limit = preset.demo_time_limit
+    if sc.task == "pouring":
+        sc.pouring.placement_jitter = preset.pouring_placement_jitter
     rep = collect(sc.validate(), conds, per_cond, path, workers=workers, progress=progress,
                   keep_failed=preset.keep_failed)
     log(f"[{task}] demonstrations: {sum(rep.successes.values())} in {path} "
@@ -323,10 +342,18 @@ def _train_worker(task: str, method: str, data: str, out: str, preset: Reproduce
     return train_stage(task, method, Path(data), Path(out), one_thread, False, lambda m: None, _WORKER_EPISODES)
 
 
+def longest_first(methods: list[str]) -> list[str]:
+    """``methods`` in the order a pool should start them: the most encoders first (a run's
+    time grows with its modalities: quick packing, run 14, V 70 s, pairs 132-136 s, three
+    182-195 s), so that no core idles while the last long run finishes (ties: as given)."""
+    return sorted(methods, key=lambda m: -len(METHODS[m][1]))
+
+
 def train_all(task: str, methods: list[str], data: Path, out: Path, preset: ReproducePreset, workers, progress,
               log) -> dict:
     """Trains every method; with ``workers`` > 1 several at once in spawned processes of one
-    torch thread each (small models use a core better that way than with more threads)."""
+    torch thread each (small models use a core better that way than with more threads),
+    longest first (:func:`longest_first`)."""
     import os
 
     workers = min(workers or os.cpu_count() or 1, len(methods))
@@ -344,7 +371,7 @@ def train_all(task: str, methods: list[str], data: Path, out: Path, preset: Repr
 
     with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
                              initializer=init_worker) as pool:
-        futs = {pool.submit(_train_worker, task, m, str(data), str(out), preset): m for m in methods}
+        futs = {pool.submit(_train_worker, task, m, str(data), str(out), preset): m for m in longest_first(methods)}
         for f in as_completed(futs):
             m = futs[f]
             done[m] = f.result()
@@ -379,9 +406,10 @@ def evaluate_all(task: str, methods: list[str], out: Path, preset: ReproducePres
                                           wall_time=stored.get("wall_time", 0.0))
                 continue
         media = m == "mulsa_vat"
+        align = {"packing": preset.packing_alignment, "pouring": preset.pouring_alignment}.get(task, "auto")
         plans[m] = plan_evaluation(out / "runs" / task / m, _eval_scenario(task, base, preset), conds, n, out_of[m],
                                    videos=preset.videos if media else 0, replays=preset.replays if media else 0,
-                                   alignment=preset.packing_alignment if task == "packing" else "auto")
+                                   alignment=align)
     by_out = {str(p.out): m for m, p in plans.items()}
 
     def reported(rep):
@@ -457,11 +485,18 @@ def pouring_errors(res: MethodResult, condition=None) -> np.ndarray:
                      if "error_g" in t.get("metric", {}) and (condition is None or t["condition"] == condition)])
 
 
-def pouring_signed(res: MethodResult) -> np.ndarray:
+def pouring_signed(res: MethodResult, condition=None) -> np.ndarray:
+    """poured - 40 g per trial (g): > 0 poured too much."""
     from mulsa_drake.evaluation import POURING_TARGET_G
 
     return np.array([t["metric"]["poured_g"] - POURING_TARGET_G for t in res.trials
-                     if "poured_g" in t.get("metric", {})])
+                     if "poured_g" in t.get("metric", {}) and (condition is None or t["condition"] == condition)])
+
+
+def pouring_spilled(res: MethodResult, condition=None) -> np.ndarray:
+    """Grams that missed the fixed cup per trial (trials recorded before it was kept: none)."""
+    return np.array([t["metric"]["spilled_g"] for t in res.trials
+                     if "spilled_g" in t.get("metric", {}) and (condition is None or t["condition"] == condition)])
 
 
 def check_findings(results: list[MethodResult]) -> list[tuple[str, bool | None, str]]:
@@ -572,6 +607,19 @@ def format_tables(results: list[MethodResult]) -> str:
             lines.append(f"| {LABELS[m]} | {_err(po[m], 'mass_60')} ({_paper_err(p60)}) | "
                          f"{_err(po[m], 'mass_100')} ({_paper_err(p100)}) | {_err(po[m])} ({pavg:.2f}) |")
         lines.append("")
+        # The paper's pouring findings are about when the pour stops (sound, touch); beads
+        # that miss the (test-shifted) fixed cup are an aiming error, a vision one.
+        rows = [m for m in TABLE_METHODS["pouring"] if m in po and len(pouring_spilled(po[m]))]
+        if rows:
+            lines += ["Where the error comes from: mean poured - 40 g (signed) and mean spilled (beads "
+                      "that missed the fixed cup, counted as not poured), g", "",
+                      "| method | signed 60 g | signed 100 g | spilled 60 g | spilled 100 g |", "|---|---|---|---|---|"]
+            for m in rows:
+                sg = [pouring_signed(po[m], c) for c in ("mass_60", "mass_100")]
+                sp = [pouring_spilled(po[m], c) for c in ("mass_60", "mass_100")]
+                lines.append(f"| {LABELS[m]} | " + " | ".join(f"{a.mean():+.2f}" if len(a) else "-" for a in sg)
+                             + " | " + " | ".join(f"{a.mean():.2f}" if len(a) else "-" for a in sp) + " |")
+            lines.append("")
     return "\n".join(lines)
 
 
@@ -633,12 +681,19 @@ def write_report(out: Path, preset: ReproducePreset, report: ReproduceReport) ->
              f"Demonstrations: {preset.packing_demos_per_base} per packing base, {preset.pouring_demos} for "
              f"pouring; trials: {preset.packing_trials_per_base} per base, {preset.pouring_trials_per_mass} "
              f"per initial mass (seeds from 100000, disjoint from the demonstrations; pouring test trials "
-             f"with the fixed cup shifted). drake {version('drake')}, torch {version('torch')}.", "",
+             f"with the fixed cup shifted)"
+             + (f"; between pouring demonstrations the fixed cup is re-placed within "
+                f"+-{1e3 * preset.pouring_placement_jitter:g} mm" if preset.pouring_placement_jitter else "")
+             + f". drake {version('drake')}, torch {version('torch')}.", "",
              "Packing trials: every method first aligns with the scripted visual alignment (the "
              "paper's A+T protocol), then its learned policy takes over for the contact and the "
              "insertion." if preset.packing_alignment == "scripted" else
              "Packing trials: each method aligns with its own learned policy (A+T, without vision, "
              "with the scripted visual alignment, as in the paper).", "",
+             "Pouring trials: the scripted expert's aiming rule keeps the stream over the fixed cup "
+             "(x), the learned policy decides the tilt: when to pour and when to stop." if
+             preset.pouring_alignment == "scripted" else
+             "Pouring trials: each method aims the stream and tilts the cup with its own learned policy.", "",
              format_tables(report.results), "## The paper's qualitative findings, checked", ""]
     for text, holds, evidence in report.findings:
         mark = "holds" if holds else ("not run" if holds is None else "does NOT hold")

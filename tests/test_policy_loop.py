@@ -108,6 +108,59 @@ def test_audio_touch_checkpoint_aligns_with_the_scripted_rule(tmp_path):
         FusionPolicySystem(tmp_path / "po", st)
 
 
+def test_pouring_scripted_aiming_steers_the_stream_onto_the_shifted_cup(tmp_path):
+    """alignment='scripted' in pouring: x follows the expert's aiming rule every tick (onto
+    the test trial's shifted fixed cup), the tilt stays the learned policy's own decision."""
+    from mulsa_drake.learning.episode import class_to_action
+    from mulsa_drake.tasks.pouring import AIM_DEAD_BAND, stream_aim_error
+
+    _tiny_checkpoint(tmp_path / "po", task="pouring")
+    sc = small_scenario()
+    sc.task = "pouring"
+    sc.pouring.initial_mass_g = 60.0
+    sc.pouring.test_trial = True
+    sc.pouring.time_limit = 4.0
+    st = build_station(sc.validate())
+    pol = FusionPolicySystem(tmp_path / "po", st, alignment="scripted")
+    assert "plant.body_poses" in [pol.get_input_port(i).get_name() for i in range(pol.num_input_ports())]
+    task = task_for(sc)
+    held, fixed = int(st.scene.object_body.index()), int(st.scene.fixed_body.index())
+    root = st.diagram.CreateDefaultContext()
+
+    def start_error(seed):
+        task.reset(st, root, seed)
+        poses = st.diagram.GetOutputPort("plant.body_poses").Eval(root)
+        return stream_aim_error(poses[held], poses[fixed])
+
+    # A start the aiming can fix within the 4 s (40 steps of 0.5 mm): 6-12 mm to go.
+    seed = next(s for s in range(100) if 0.006 < abs(start_error(s)) < 0.012)
+    loop = EpisodeLoop(st, pol, task)
+    ticks = []
+
+    def on_tick(root):
+        pc = pol.GetMyContextFromRoot(root)
+        poses = st.diagram.GetOutputPort("plant.body_poses").Eval(st.diagram.GetMyContextFromRoot(root))
+        ticks.append((np.array(pol.GetOutputPort("action").Eval(pc)), np.array(pol.GetOutputPort("logits").Eval(pc)),
+                      stream_aim_error(poses[held], poses[fixed])))
+
+    loop.run(seed, on_tick=on_tick)
+    step = sc.pouring.step_x
+    errs = np.array([e for _, _, e in ticks])
+    # The shift is real and the stream starts off the cup by more than a centimetre...
+    assert abs(task.start(st, seed)["fixed_cup_shift"]) >= 0.005 and abs(errs[0]) > 0.005, errs[:3]
+    for k in range(1, len(ticks)):
+        a, logits, _ = ticks[k]
+        # ...x is the aiming rule on the poses the tick saw (the action read at t_{k+1} was
+        # decided at t_k, just after the poses of t_k)...
+        e = errs[k - 1]
+        if abs(abs(e) - AIM_DEAD_BAND * step) > 1e-5:  # (the arm moves ~0.5 um in those 0.1 ms)
+            assert a[0] == (np.sign(e) if abs(e) > AIM_DEAD_BAND * step else 0.0), (k, a, e)
+        # ...and the tilt is the model's argmax.
+        assert a[1] == class_to_action(np.array([int(np.argmax(logits))]), 2)[0][1], (k, a)
+    # It steers the stream over the fixed cup's centre to within a step.
+    assert abs(errs[-1]) <= 2 * step, errs[-5:]
+
+
 def test_live_logits_match_the_training_loader(ckpt, tmp_path):
     sc = small_scenario("back_flat", time_limit=1.5)
     st = build_station(sc)
@@ -209,8 +262,6 @@ def test_evaluate_bad_input(ckpt, tmp_path):
         (["--task", "packing", "--checkpoint", str(tmp_path / "pour")], "is a 'pouring' policy, not 'packing'"),
         (["--task", "packing", "--checkpoint", str(ckpt), "--trials-per-base", "0"], "positive integer"),
         (["--task", "packing", "--checkpoint", str(ckpt), "--bases", "round"], "unknown base 'round'"),
-        (["--task", "pouring", "--checkpoint", str(tmp_path / "pour"), "--alignment", "scripted"],
-         "alignment='scripted' exists for packing only"),
     ]
     try:
         check_task_supported("pouring")

@@ -262,6 +262,38 @@ def test_open_loop_schedule_tuned_for_60_g_misses_with_100_g():
     assert abs(poured(100.0, n) - 40.0) > 5.0  # (measured: ~80 g: the flow starts earlier, ends alike)
 
 
+def test_placement_jitter_re_places_the_fixed_cup_between_demonstrations():
+    """Demonstrations may put the fixed cup back within +-jitter (a person re-places it after
+    emptying it); the start's tilt and offset and the test trials' shift do not change."""
+    def starts(jitter, test=False, n=20):
+        sc = Scenario(task="pouring")
+        sc.pouring.initial_mass_g, sc.pouring.placement_jitter, sc.pouring.test_trial = 60.0, jitter, test
+        task = pouring.PouringTask(sc.validate())
+        return sc, task, [task.start(None, s) for s in range(n)]
+
+    _, _, fixed = starts(0.0)
+    sc, task, jittered = starts(0.01)
+    assert all(a["fixed_cup_shift"] == 0.0 for a in fixed)
+    shifts = np.array([b["fixed_cup_shift"] for b in jittered])
+    assert np.all(np.abs(shifts) <= 0.01) and shifts.max() - shifts.min() > 0.01
+    for a, b in zip(fixed, jittered, strict=True):
+        assert (a["start_tilt_deg"], a["start_offset"]) == (b["start_tilt_deg"], b["start_offset"])
+    assert starts(0.0, test=True)[2] == starts(0.01, test=True)[2]
+    # The plant puts the cup (and its scale) there.
+    sc.camera.enabled = False
+    st = build_station(sc)
+    root = st.diagram.CreateDefaultContext()
+    pctx = st.plant.GetMyContextFromRoot(root)
+    x = []
+    for seed in (0, 6):
+        task.reset(st, root, seed)
+        x.append(st.plant.EvalBodyPoseInWorld(pctx, st.scene.fixed_body).translation()[0])
+    assert x[1] - x[0] == pytest.approx(shifts[6] - shifts[0], abs=1e-9)
+    sc.pouring.placement_jitter = 0.05
+    with pytest.raises(ConfigError, match=r"pouring.placement_jitter=0.05 m must be in \[0, 0.03\]"):
+        sc.validate()
+
+
 # --------------------------------------------------------------------------------------
 # Configuration errors
 

@@ -17,7 +17,8 @@ TOY = dataclasses.replace(
     PRESETS["quick"], name="toy", description="toy budget for the test suite",
     packing_demos_per_base=1, pouring_demos=2, packing_trials_per_base=1, pouring_trials_per_mass=1,
     train=dict(**TINY_WINDOW, **TINY_MODEL, epochs=1, num_threads=1, progress=False),
-    demo_time_limit=1.5, keep_failed=True, packing_time_limit=0.6, pouring_time_limit=0.6, videos=1, replays=0)
+    demo_time_limit=1.5, keep_failed=True, packing_time_limit=0.6, pouring_time_limit=0.6, videos=1, replays=0,
+    pouring_placement_jitter=0.01)
 
 
 @pytest.fixture(scope="module")
@@ -50,6 +51,13 @@ def test_toy_reproduction_writes_the_report(toy_run):
     for m in ("mulsa_vat", "mulsa_v"):
         assert json.loads((out / "eval" / "packing" / m / "trials.json").read_text())["alignment"] == "scripted"
         assert json.loads((out / "eval" / "pouring" / m / "trials.json").read_text())["alignment"] == "none"
+    # The pouring demonstrations re-place the fixed cup (ReproducePreset.pouring_placement_jitter).
+    from mulsa_drake.data.store import Dataset
+
+    j = TOY.pouring_placement_jitter
+    shifts = [e.attrs["info"]["fixed_cup_shift"] for e in Dataset.open(out / "data" / "pouring").episodes()]
+    assert len(shifts) == 2 and all(0 < abs(x) <= j for x in shifts), shifts
+    assert f"the fixed cup is re-placed within +-{1e3 * j:g} mm" in text
     assert len(rep.findings) == 4 and all(isinstance(h, bool) for _, h, _ in rep.findings)
     for f in ("figures/packing_methods.png", "figures/pouring_methods.png", "figures/fig5_packing.png"):
         assert (out / f).stat().st_size > 2000, f
@@ -95,6 +103,39 @@ def test_findings_follow_the_numbers():
     assert not found["Packing: MulSA (V+A+T) has the best average success"]
 
 
+def test_pouring_error_breakdown_separates_aiming_from_stopping():
+    """The report splits Table 3's error into when the pour stopped (signed) and what missed
+    the fixed cup (spilled); trials recorded without spilled_g leave the table out."""
+    def trial(c, poured, spilled):
+        return {"condition": c, "seed": 0, "success": False,
+                "metric": {"poured_g": poured, "error_g": abs(poured - 40), "spilled_g": spilled}}
+    res = [MethodResult("pouring", "mulsa_vat", [trial("mass_60", 33.0, 7.0), trial("mass_100", 41.0, 0.0)]),
+           MethodResult("pouring", "mulsa_v", [trial("mass_60", 38.0, 0.0), trial("mass_100", 100.0, 0.0)])]
+    table = format_tables(res)
+    assert "| MulSA (V+A+T) | -7.00 | +1.00 | 7.00 | 0.00 |" in table
+    assert "| MulSA (V) | -2.00 | +60.00 | 0.00 | 0.00 |" in table
+    for r in res:
+        for t in r.trials:
+            del t["metric"]["spilled_g"]
+    assert "Where the error comes from" not in format_tables(res)
+    # The trial records keep it: the pouring task's measurement names what missed the cup.
+    from mulsa_drake.evaluation import task_metric
+    from mulsa_drake.tasks.common import Outcome
+
+    m = task_metric("pouring", Outcome(False, "off_target", info={"poured_g": 33.5, "spilled_g": 7.2}))
+    assert m == pytest.approx({"poured_g": 33.5, "error_g": 6.5, "spilled_g": 7.2})
+    assert task_metric("packing", Outcome(True, "inserted")) == {}
+
+
+def test_training_pool_starts_the_longest_runs_first():
+    from mulsa_drake.reproduce import TABLE_METHODS, longest_first
+
+    order = longest_first(list(TABLE_METHODS["packing"]))
+    assert sorted(order) == sorted(TABLE_METHODS["packing"])
+    assert order[:3] == ["direct_concat", "du_lstm", "mulsa_vat"] and order[-1] == "mulsa_v"
+    assert set(order[3:6]) == {"mulsa_va", "mulsa_vt", "mulsa_at"}
+
+
 def test_bad_input_is_refused(tmp_path):
     for kw, frag in ((dict(task="round"), "unknown task 'round'"), (dict(preset="fast"), "unknown preset 'fast'"),
                      (dict(methods=["mulsa_xyz"]), "unknown method 'mulsa_xyz'"), (dict(workers=0), "workers")):
@@ -103,6 +144,10 @@ def test_bad_input_is_refused(tmp_path):
             reproduce(args.pop("task"), args.pop("preset"), args.pop("out"), **args)
     with pytest.raises(ReproduceError, match="packing_alignment must be 'auto' or 'scripted', got 'sideways'"):
         dataclasses.replace(PRESETS["quick"], packing_alignment="sideways")
+    with pytest.raises(ReproduceError, match="pouring_alignment must be 'auto' or 'scripted', got 'up'"):
+        dataclasses.replace(PRESETS["quick"], pouring_alignment="up")
+    with pytest.raises(ReproduceError, match=r"pouring_placement_jitter must be in \[0, 0.03\] m, got 0.1"):
+        dataclasses.replace(PRESETS["quick"], pouring_placement_jitter=0.1)
     r = subprocess.run([sys.executable, "-m", "mulsa_drake.cli", "reproduce", "--task", "packing", "--quick",
                         "--methods", "nope", "--out", str(tmp_path / "r")], capture_output=True, text=True)
     assert r.returncode == 2 and "invalid choice: 'nope'" in r.stderr

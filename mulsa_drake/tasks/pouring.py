@@ -309,7 +309,9 @@ class PouringTask:
         return self.params.time_limit
 
     def start(self, station, seed: int) -> dict:
-        """The episode's random start (from ``seed``): tilt, offset, test shift."""
+        """The episode's random start (from ``seed``): tilt, offset, and the fixed cup's shift
+        (a test trial's, else the placement jitter's; drawn last, so that neither moves the
+        tilt or the offset of the same seed)."""
         if seed < 0:
             raise ValueError(f"seed must be a non-negative integer, got {seed}")
         p = self.params
@@ -319,6 +321,8 @@ class PouringTask:
         shift = 0.0
         if p.test_trial:
             shift = float(rng.choice([-1.0, 1.0]) * rng.uniform(*p.test_shift_range))
+        elif p.placement_jitter > 0:
+            shift = float(rng.uniform(-p.placement_jitter, p.placement_jitter))
         return {"start_tilt_deg": math.degrees(tilt), "start_offset": offset, "fixed_cup_shift": shift}
 
     def start_pose(self, station, info: dict) -> RigidTransform:
@@ -400,6 +404,28 @@ class PouringTask:
 
 
 ALIGN, POUR, RETURN, HOLD = range(4)
+AIM_DEAD_BAND = 0.6  # steps: |aim error| below this many x steps asks for no x move
+
+
+def stream_aim_error(X_WO: RigidTransform, X_WF: RigidTransform, seen_dx: float = 0.0) -> float:
+    """m along W x from where the stream would cross the fixed cup's rim to the fixed cup's
+    centre as seen (its x + ``seen_dx``); > 0: the held cup must move +x. The crossing is a
+    person's guess: the held cup's lip (``X_WO``, radius to the wall's outside, at the rim's
+    height in O) plus a drift of ``STREAM_DRIFT_SPEED`` times the fall to the fixed cup's
+    rim (``X_WF``)."""
+    _, lip = BeadFlow.tilt_and_lip(X_WO)
+    r = g.HELD_CUP_RADIUS + g.CUP_WALL
+    p_lip = X_WO @ np.array([r * lip[0], r * lip[1], g.HELD_CUP_HEIGHT])
+    z_rim = X_WF.translation()[2] + g.FIXED_CUP_HEIGHT
+    fall = math.sqrt(2.0 * max(p_lip[2] - z_rim, 0.0) / GRAVITY)
+    x_cross = p_lip[0] + STREAM_DRIFT_SPEED * fall
+    return float((X_WF.translation()[0] + seen_dx) - x_cross)
+
+
+def aim_action(err: float, step_x: float) -> float:
+    """The x action (-1, 0, 1) that steps the stream towards the fixed cup (``err`` from
+    :func:`stream_aim_error`, ``step_x`` m per action)."""
+    return float(np.sign(err)) if abs(err) > AIM_DEAD_BAND * step_x else 0.0
 PREDICT_WITHIN = 15.0  # g: the expert starts predicting its stop when this close to the target
 
 
@@ -444,7 +470,6 @@ class ScriptedPouringPolicy(LeafSystem):
         self._target = p.target_mass_g if target_mass is None else target_mass
         self._m0 = p.initial_mass_g if initial_mass is None else initial_mass
         self._model = OutflowModel(p.beads)
-        self._lip_r = g.HELD_CUP_RADIUS + g.CUP_WALL
         self.DeclareAbstractInputPort("plant.body_poses", AbstractValue.Make([RigidTransform()]))
         self.DeclareVectorInputPort("scale.mass_g", 1)
         self._mem = self.DeclareAbstractState(AbstractValue.Make(self._initial_memory(0)))
@@ -505,15 +530,9 @@ class ScriptedPouringPolicy(LeafSystem):
         reading = float(self.get_input_port(1).Eval(context)[0])
         X_WO, X_WF = poses[self._held], poses[self._fixed]
         mem["readings"] = (tuple(mem["readings"]) + (reading,))[-8:]
-        tilt, lip = BeadFlow.tilt_and_lip(X_WO)
-        # Where the stream would cross the fixed cup's rim (a person's guess).
-        p_lip = X_WO @ np.array([self._lip_r * lip[0], self._lip_r * lip[1], g.HELD_CUP_HEIGHT])
-        z_rim = X_WF.translation()[2] + g.FIXED_CUP_HEIGHT
-        fall = math.sqrt(2.0 * max(p_lip[2] - z_rim, 0.0) / GRAVITY)
-        x_cross = p_lip[0] + STREAM_DRIFT_SPEED * fall
-        err = (X_WF.translation()[0] + mem["seen_dx"]) - x_cross
-        step = self._space.step_plus[0]
-        a_x = float(np.sign(err)) if abs(err) > 0.6 * step else 0.0
+        tilt, _ = BeadFlow.tilt_and_lip(X_WO)
+        err = stream_aim_error(X_WO, X_WF, mem["seen_dx"])
+        a_x = aim_action(err, self._space.step_plus[0])
         phase = mem["phase"]
         a_phi = 0
         out_g, slope = self._left_cup(mem["readings"])
