@@ -12,6 +12,17 @@ from mulsa_drake.parallel import init_worker
 init_worker()
 
 
+@pytest.fixture(autouse=True)
+def _collect_garbage_on_the_main_thread():
+    """Finalise each test's unreachable Drake systems (stations, VTK renderers) on this
+    thread: left for the next collection, they can be collected on a library's worker
+    thread (zarr's I/O loop), where one test process aborted."""
+    yield
+    import gc
+
+    gc.collect()
+
+
 @pytest.fixture(autouse=True, scope="session")
 def _torch_one_thread():
     """Tests use small tensors and run two at a time (pytest -n 2): one torch thread each."""

@@ -41,6 +41,7 @@ next writer removes; re-running a collection skips ids that exist.
 
 from __future__ import annotations
 
+import gc
 import json
 import os
 import shutil
@@ -180,6 +181,10 @@ class Dataset:
             raise DatasetError(f"episode {episode_id!r} already exists in {str(self.root)!r}")
         tmp = self.root / "episodes" / f".tmp-{episode_id}-{os.getpid()}"
         shutil.rmtree(tmp, ignore_errors=True)
+        # zarr runs its I/O on a thread of its own; a garbage collection it triggers there
+        # would finalise the caller's unreachable Drake systems (stations, renderers) off
+        # their thread: a test process aborted that way once. Collect them here first.
+        gc.collect()
         g = zarr.open_group(str(tmp), mode="w")
         for key, value in arrays.items():
             a = np.ascontiguousarray(value)
