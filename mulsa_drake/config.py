@@ -200,6 +200,9 @@ class BeadParams:
                               "must be in (0, 2)")
 
 
+PLACEMENT_JITTER_MAX = 0.03  # m: the fixed cup's re-placement between demonstrations, at most
+
+
 @dataclass
 class PouringParams:
     """The pouring task: 1 mm beads from the held cup into the fixed cup on a scale."""
@@ -267,8 +270,9 @@ class PouringParams:
             r = getattr(self, name)
             if len(r) != 2 or not (lo <= r[0] <= r[1] <= hi):
                 raise ConfigError(f"pouring.{name}={r!r} must be [low, high] with {lo} <= low <= high <= {hi}")
-        if not (isinstance(self.placement_jitter, (int, float)) and 0.0 <= self.placement_jitter <= 0.03):
-            raise ConfigError(f"pouring.placement_jitter={self.placement_jitter!r} m must be in [0, 0.03]")
+        j = self.placement_jitter
+        if not (isinstance(j, (int, float)) and 0.0 <= j <= PLACEMENT_JITTER_MAX):
+            raise ConfigError(f"pouring.placement_jitter={j!r} m must be in [0, {PLACEMENT_JITTER_MAX:g}]")
         if self.return_margin_deg < 0:
             raise ConfigError(f"pouring.return_margin_deg={self.return_margin_deg!r} must be >= 0")
         self.beads.validate()

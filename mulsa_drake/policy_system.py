@@ -173,8 +173,11 @@ class FusionPolicySystem(LeafSystem):
         if self.alignment == "scripted" and cfg.task == "pouring":
             self._ports["poses"] = self.DeclareAbstractInputPort(
                 "plant.body_poses", AbstractValue.Make([RigidTransform()]))
+            from mulsa_drake.tasks.pouring import aim_action, stream_aim_error
+
             self._held = int(station.scene.object_body.index())
             self._fixed = int(station.scene.fixed_body.index())
+            self._aim_action, self._stream_aim_error = aim_action, stream_aim_error
         elif self.alignment == "scripted":
             self._ports["tcp"] = self.DeclareAbstractInputPort(
                 "panda.tcp_pose_measured", AbstractValue.Make(RigidTransform()))
@@ -204,7 +207,7 @@ class FusionPolicySystem(LeafSystem):
     # ------------------------------------------------------------------ episode state
     def _initial_memory(self) -> PolicyMemory:
         hist = {m: [] for m in self.modalities}
-        return PolicyMemory(history=hist, aligning=self.alignment == "scripted" and self.model_config.task == "packing")
+        return PolicyMemory(history=hist, aligning="tcp" in self._ports)  # packing's alignment phase
 
     def reset(self, context, seed: int = 0) -> None:
         """New episode: empty history, alignment phase (if any), zero outputs. The policy is
@@ -250,10 +253,9 @@ class FusionPolicySystem(LeafSystem):
 
     def _aim_x(self, context) -> float:
         """Pouring's scripted aiming: the expert's x action for the stream (no vision noise)."""
-        from mulsa_drake.tasks.pouring import aim_action, stream_aim_error
-
         poses = self._ports["poses"].Eval(context)
-        return aim_action(stream_aim_error(poses[self._held], poses[self._fixed]), self.space.step_plus[0])
+        return self._aim_action(self._stream_aim_error(poses[self._held], poses[self._fixed]),
+                                self.space.step_plus[0])
 
     def _update(self, context, state) -> None:
         mem = self.memory(context)

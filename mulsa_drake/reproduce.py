@@ -41,7 +41,7 @@ from typing import Any, Callable
 import numpy as np
 
 from mulsa_drake import geometry as g
-from mulsa_drake.config import Scenario
+from mulsa_drake.config import PLACEMENT_JITTER_MAX, Scenario
 from mulsa_drake.io import write_bytes_atomic, write_text_atomic
 
 TASKS = ("packing", "pouring")
@@ -123,8 +123,8 @@ class ReproducePreset:
         if self.pouring_alignment not in ("auto", "scripted"):
             raise ReproduceError(f"pouring_alignment must be 'auto' or 'scripted', got {self.pouring_alignment!r}")
         j = self.pouring_placement_jitter
-        if not (isinstance(j, (int, float)) and 0.0 <= j <= 0.03):
-            raise ReproduceError(f"pouring_placement_jitter must be in [0, 0.03] m, got {j!r}")
+        if not (isinstance(j, (int, float)) and 0.0 <= j <= PLACEMENT_JITTER_MAX):
+            raise ReproduceError(f"pouring_placement_jitter must be in [0, {PLACEMENT_JITTER_MAX:g}] m, got {j!r}")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -138,7 +138,7 @@ PRESETS: dict[str, ReproducePreset] = {
                      "64 x 48, D = 64, MLP (256, 256), 8 epochs, 20 pouring demonstrations (10 per "
                      "initial mass; the paper has 5), 5 closed-loop trials per packing base and 4 per "
                      "initial mass, packing trials aligned by the scripted visual alignment, the fixed "
-                     "cup re-placed within +-10 mm between pouring demonstrations, no Table 2"),
+                     "cup re-placed within +-15 mm between pouring demonstrations, no Table 2"),
         # With 3 trials per condition a base's 95 % Wilson interval at 2 of 3 is [0.21, 0.94]:
         # the findings' differences of 0.25 were left to chance. 5 and 4 fit the budget.
         real_objects=False, packing_trials_per_base=5, pouring_trials_per_mass=4, train_quick=True,
@@ -156,7 +156,7 @@ PRESETS: dict[str, ReproducePreset] = {
         # With the fixed cup in exactly one place in all 20 demonstrations the small policies
         # learned its absolute position: on a test cup shifted +9.5 mm they stopped where the
         # training cup was and 5-8 g missed it at 60 g (session 12). People re-place the cup
-        # after emptying it; +-10 mm here.
+        # after emptying it; +-15 mm here (+-10 mm failed at the edge of its range, run 16).
         pouring_placement_jitter=0.015),
     "cpu": ReproducePreset(
         name="cpu",
