@@ -304,6 +304,12 @@ def plan_evaluation(checkpoint, base: Scenario, conditions: list[str], trials_pe
     except ValueError as e:
         raise EvaluationError(str(e)) from None
     scenarios = {c: scenario_for(base, c) for c in conditions}
+    src = meta.get("camera_source_wh")
+    if src is not None and "v" in meta["model_config"]["modalities"]:
+        # The camera renders the frames the policy learned on (a frame rendered small and one
+        # rendered large, then both resized to the model's input, differ in their aliasing).
+        for sc in scenarios.values():
+            sc.camera.width, sc.camera.height = int(src[0]), int(src[1])
     # Build one policy here first: a bad checkpoint / station pairing fails before any worker.
     load_checkpoint(ck)
     outp = Path(out)

@@ -141,6 +141,11 @@ class FusionPolicySystem(LeafSystem):
             if system not in station.systems:
                 raise ValueError(f"the checkpoint uses modality {m!r} but the station has no {system} "
                                  f"(scenario {flag} is false)")
+        src = ck.meta.get("camera_source_wh")
+        if "v" in self.modalities and src is not None and [sc.camera.width, sc.camera.height] != list(src):
+            raise ValueError(f"the checkpoint learned on {src[0]} x {src[1]} camera frames but the station "
+                             f"renders {sc.camera.width} x {sc.camera.height}: set camera.width/height to "
+                             f"{src[0]}/{src[1]} (mulsa evaluate does so itself)")
         self.space = station.action_space
         if self.space.dim != cfg.action_dims:
             raise ValueError(f"checkpoint has {cfg.action_dims} action dims, the station's action space "

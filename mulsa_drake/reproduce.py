@@ -110,6 +110,8 @@ class ReproducePreset:
     # demonstration (PouringParams.placement_jitter; the test trials' shift is separate).
     pouring_placement_jitter: float = 0.0
     pouring_time_limit: float | None = None
+    # (W, H) px the camera renders in demonstrations and trials (None: the scenario's).
+    camera_wh: tuple[int, int] | None = None
     videos: int = 1  # sensor videos of the first trials of MulSA (V+A+T)
     replays: int = 1  # Meshcat HTML replays of the first trials of MulSA (V+A+T)
     # Smoke-test knobs (the tests' toy budget): cut demonstrations short and keep them even
@@ -122,6 +124,11 @@ class ReproducePreset:
             raise ReproduceError(f"packing_alignment must be 'auto' or 'scripted', got {self.packing_alignment!r}")
         if self.pouring_alignment not in ("auto", "scripted"):
             raise ReproduceError(f"pouring_alignment must be 'auto' or 'scripted', got {self.pouring_alignment!r}")
+        wh = self.camera_wh
+        if wh is not None and not (len(wh) == 2 and all(isinstance(v, int) and 16 <= v <= 4096 for v in wh)):
+            raise ReproduceError(f"camera_wh must be None or two whole numbers of pixels in [16, 4096], got {wh!r}")
+        if wh is not None:
+            self.camera_wh = (int(wh[0]), int(wh[1]))
         j = self.pouring_placement_jitter
         if not (isinstance(j, (int, float)) and 0.0 <= j <= PLACEMENT_JITTER_MAX):
             raise ReproduceError(f"pouring_placement_jitter must be in [0, {PLACEMENT_JITTER_MAX:g}] m, got {j!r}")
@@ -134,7 +141,8 @@ PRESETS: dict[str, ReproducePreset] = {
     "quick": ReproducePreset(
         name="quick",
         description=("reduced settings for a 2-core CPU: small 4-layer conv encoders instead of "
-                     "ResNet-18, camera frames 64 x 48 (no crop jitter), tactile 70 x 52 cropped to "
+                     "ResNet-18, the camera rendered at 160 x 120 and resized to 64 x 48 frames (no crop "
+                     "jitter), tactile 70 x 52 cropped to "
                      "64 x 48, D = 64, MLP (256, 256), 8 epochs, 20 pouring demonstrations (10 per "
                      "initial mass; the paper has 5), 5 closed-loop trials per packing base and 4 per "
                      "initial mass, packing trials aligned by the scripted visual alignment, the fixed "
@@ -148,6 +156,9 @@ PRESETS: dict[str, ReproducePreset] = {
         train=dict(encoder="small_cnn", epochs=8, lr=1e-3, early_stopping_patience=None, val_fraction=0.1,
                    num_threads=2, coord_conv=True),
         packing_time_limit=30.0, videos=1, replays=1,
+        # The policies see 64 x 48 frames: rendered at 160 x 120 (2.5 px per frame pixel) the
+        # camera costs 11 ms a frame instead of 18 (in an episode, software GL), ~9 % of a trial.
+        camera_wh=(160, 120),
         # The small policies' learned alignment ends 7-13 mm (median) off the pocket and decides
         # trials by their start; aligned by the heuristic (the paper's A+T protocol) the
         # methods are compared where the paper's findings lie, at the contact (docs/reproduce.md,
@@ -244,18 +255,20 @@ def _conditions(task: str) -> list[str]:
     return list(POURING_MASSES)
 
 
-def _scenario(task: str, base: Scenario | None) -> Scenario:
+def _scenario(task: str, base: Scenario | None, preset: ReproducePreset) -> Scenario:
     import copy
 
     sc = copy.deepcopy(base) if base is not None else Scenario()
     sc.task = "pouring" if task == "pouring" else "packing"
+    if preset.camera_wh is not None:
+        sc.camera.width, sc.camera.height = preset.camera_wh
     return sc
 
 
 def _eval_scenario(task: str, base: Scenario | None, preset: ReproducePreset) -> Scenario:
     """Evaluation scenario: the preset's time limits (pouring test trials, with the fixed
     cup shifted, are set by :func:`mulsa_drake.evaluation.scenario_for`)."""
-    sc = _scenario(task, base)
+    sc = _scenario(task, base, preset)
     if sc.task == "pouring":
         if preset.pouring_time_limit is not None:
             sc.pouring.time_limit = preset.pouring_time_limit
@@ -273,7 +286,7 @@ def collect_stage(task: str, out: Path, preset: ReproducePreset, base: Scenario 
     n = preset.pouring_demos if task == "pouring" else preset.packing_demos_per_base
     conds = _conditions(task)
     per_cond = n if task != "pouring" else max(1, math.ceil(n / len(conds)))
-    sc = _scenario(task, base)
+    sc = _scenario(task, base, preset)
     if preset.demo_time_limit is not None:
         (sc.pouring if sc.task == "pouring" else sc.packing).time_limit = preset.demo_time_limit
     if sc.task == "pouring":

@@ -29,11 +29,11 @@ sys.path.insert(0, __file__.rsplit("/", 1)[0])
 from test_data import small_scenario  # noqa: E402
 
 
-def _tiny_checkpoint(path, modalities="vat", task="packing", seed=0):
+def _tiny_checkpoint(path, modalities="vat", task="packing", seed=0, extra=None):
     torch.manual_seed(seed)
     model = build_model(tiny_model_config(modalities=modalities, task=task), load_pretrained=False)
     fe = {"tactile": preprocess.get_tactile_difference("auto")[1], "audio": preprocess.get_audio_frontend("auto")[2]}
-    return save_checkpoint(path, model, window_config=tiny_window(), frontends=fe)
+    return save_checkpoint(path, model, window_config=tiny_window(), frontends=fe, extra=extra)
 
 
 @pytest.fixture(scope="module")
@@ -253,6 +253,25 @@ def test_evaluate_cli_end_to_end(ckpt, tmp_path):
              "--no-progress")
     assert r.returncode == 0, r.stderr
     assert json.loads((out2 / "trials.json").read_text())["alignment"] == "scripted"
+
+
+def test_trials_render_the_camera_frames_the_policy_learned_on(tmp_path):
+    """A checkpoint records its training frames' camera size (camera_source_wh): the policy
+    system refuses a station that renders another, and the evaluation plan renders it."""
+    from mulsa_drake.config import load_scenario
+    from mulsa_drake.evaluation import plan_evaluation
+
+    _tiny_checkpoint(tmp_path / "ck" / "best", extra={"camera_source_wh": [48, 36]})
+    sc = small_scenario(time_limit=0.5)  # 64 x 48
+    with pytest.raises(ValueError, match="learned on 48 x 36 camera frames but the station renders 64 x 48"):
+        FusionPolicySystem(tmp_path / "ck", build_station(sc))
+    plan = plan_evaluation(tmp_path / "ck", sc, ["back_flat"], 1, tmp_path / "out")
+    trial_sc = load_scenario(data=plan.scenario_yaml["back_flat"])
+    assert (trial_sc.camera.width, trial_sc.camera.height) == (48, 36)
+    FusionPolicySystem(tmp_path / "ck", build_station(trial_sc))  # accepted
+    # A touch-and-sound policy does not look at the camera: no constraint.
+    _tiny_checkpoint(tmp_path / "at" / "best", modalities="at", extra={"camera_source_wh": [48, 36]})
+    FusionPolicySystem(tmp_path / "at", build_station(sc))
 
 
 def test_evaluate_bad_input(ckpt, tmp_path):

@@ -18,7 +18,7 @@ TOY = dataclasses.replace(
     packing_demos_per_base=1, pouring_demos=2, packing_trials_per_base=1, pouring_trials_per_mass=1,
     train=dict(**TINY_WINDOW, **TINY_MODEL, epochs=1, num_threads=1, progress=False),
     demo_time_limit=1.5, keep_failed=True, packing_time_limit=0.6, pouring_time_limit=0.6, videos=1, replays=0,
-    pouring_placement_jitter=0.01)
+    pouring_placement_jitter=0.01, camera_wh=(48, 36))
 
 
 @pytest.fixture(scope="module")
@@ -58,6 +58,16 @@ def test_toy_reproduction_writes_the_report(toy_run):
     shifts = [e.attrs["info"]["fixed_cup_shift"] for e in Dataset.open(out / "data" / "pouring").episodes()]
     assert len(shifts) == 2 and all(0 < abs(x) <= j for x in shifts), shifts
     assert f"the fixed cup is re-placed within +-{1e3 * j:g} mm" in text
+    # The preset's camera size: demonstrations rendered at it, the checkpoints record it, and the
+    # trials render it again (the small_scenario base has 64 x 48).
+    from mulsa_drake.learning.checkpoint import read_meta
+
+    for task in ("packing", "pouring"):
+        ep = next(iter(Dataset.open(out / "data" / task).episodes()))
+        assert ep.group()["observation.images.camera"].shape[1:3] == (36, 48)
+        assert read_meta(out / "runs" / task / "mulsa_vat" / "best.json")["camera_source_wh"] == [48, 36]
+    video_ep = next(iter(Dataset.open(out / "eval" / "packing" / "mulsa_vat" / "episodes").episodes()))
+    assert video_ep.group()["observation.images.camera"].shape[1:3] == (36, 48)
     assert len(rep.findings) == 4 and all(isinstance(h, bool) for _, h, _ in rep.findings)
     for f in ("figures/packing_methods.png", "figures/pouring_methods.png", "figures/fig5_packing.png"):
         assert (out / f).stat().st_size > 2000, f
@@ -148,6 +158,9 @@ def test_bad_input_is_refused(tmp_path):
         dataclasses.replace(PRESETS["quick"], pouring_alignment="up")
     with pytest.raises(ReproduceError, match=r"pouring_placement_jitter must be in \[0, 0.03\] m, got 0.1"):
         dataclasses.replace(PRESETS["quick"], pouring_placement_jitter=0.1)
+    for wh in ((160,), (160, 0), (160.5, 120)):
+        with pytest.raises(ReproduceError, match=r"camera_wh must be None or two whole numbers of pixels"):
+            dataclasses.replace(PRESETS["quick"], camera_wh=wh)
     r = subprocess.run([sys.executable, "-m", "mulsa_drake.cli", "reproduce", "--task", "packing", "--quick",
                         "--methods", "nope", "--out", str(tmp_path / "r")], capture_output=True, text=True)
     assert r.returncode == 2 and "invalid choice: 'nope'" in r.stderr

@@ -49,6 +49,7 @@ def load_training_episodes(path: str | Path, *, task: str | None = None, camera_
             raise DatasetError(f"episode {rec.episode_id} lacks {missing}: record with the camera, GelSight "
                                "and microphone enabled to train on it")
         cam = g["observation.images.camera"][...]
+        source_wh = (int(cam.shape[2]), int(cam.shape[1]))
         left, right = g["observation.images.tactile_left"][...], g["observation.images.tactile_right"][...]
         if camera_wh is not None:
             cam = resize_frames(cam, tuple(camera_wh))
@@ -62,6 +63,7 @@ def load_training_episodes(path: str | Path, *, task: str | None = None, camera_
             audio=g["observation.audio"][...].astype(np.float32), audio_rate=rate,
             action_times=g["action.timestamp"][...], action=g["action"][...].astype(np.int8),
             proprio={"ee_pose": _ee_pose6(g["observation.state.tcp_pose"][...])},
+            camera_source_wh=source_wh,
         ))
     if not episodes:
         raise DatasetError(f"dataset {str(path)!r} has no successful episodes to train on")

@@ -391,6 +391,13 @@ class WindowDataset(torch.utils.data.Dataset):
         return {"tactile": self._frontends["t"][-1], "audio": self._frontends["a"][-1]}
 
     @property
+    def camera_source_wh(self) -> tuple[int, int] | None:
+        """(W, H) px of the recorded camera frames when every episode gives the same one
+        (None: unknown or mixed)."""
+        sizes = {e.camera_source_wh for e in self.episodes}
+        return next(iter(sizes)) if len(sizes) == 1 else None
+
+    @property
     def hash(self) -> str:
         if self._hash is None:
             self._hash = dataset_hash(self.episodes)

@@ -93,6 +93,7 @@ class Episode:
         action: (K, d) int8 in {-1, 0, 1}; d = 3 packing (x, y, z), d = 2 pouring (x, phi).
         proprio: optional extra arrays at ``action_times`` (e.g. ``"ee_pose"`` (K, 6) used by
             the auxiliary pose head). Ignored otherwise.
+        camera_source_wh: (W, H) px of the recorded camera frames (before a resize on load).
     """
 
     task: str
@@ -108,6 +109,9 @@ class Episode:
     action: np.ndarray
     audio_rate: int = 44100
     proprio: dict[str, np.ndarray] = field(default_factory=dict)
+    # (W, H) px of the camera frames as recorded, before any resize on load (None: unknown).
+    # Checkpoints keep it so that closed-loop trials render the frames the policy learned on.
+    camera_source_wh: tuple[int, int] | None = None
 
     def __post_init__(self) -> None:
         self.validate()
