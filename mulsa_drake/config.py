@@ -345,11 +345,12 @@ class Scenario:
         self.microphone.validate()
         self.recording.validate()
         if self.gelsight.enabled:
-            ratio = self.gelsight.sensor.update_rate_hz / self.recording.tactile_image_hz
+            rate = self.gelsight.sensor.frame_rate_hz
+            ratio = rate / self.recording.tactile_image_hz
             if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
                 raise ConfigError(
-                    f"recording.tactile_image_hz={self.recording.tactile_image_hz} must divide the GelSight rate "
-                    f"{self.gelsight.sensor.update_rate_hz} Hz")
+                    f"recording.tactile_image_hz={self.recording.tactile_image_hz} must divide the GelSight frame "
+                    f"rate {rate:g} Hz (gelsight.sensor.update_rate_hz / frame_stride)")
         self.packing.validate()
         self.pouring.validate()
         _check_positive("policy_rate_hz", self.policy_rate_hz)

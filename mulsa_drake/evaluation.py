@@ -140,6 +140,28 @@ def scenario_for(base: Scenario, condition: str) -> Scenario:
     return sc
 
 
+def lean_scenario(sc: Scenario, modalities: str) -> Scenario:
+    """``sc`` with only the sensors a policy of ``modalities`` reads, and the GelSight computing
+    only the frames the policy reads (``frame_stride``: update_rate_hz / policy_rate_hz when
+    whole). The sensors observe the plant and never act on it, so a trial's physics, the
+    policy's inputs and its outcome are the same as with every sensor at its full rate
+    (tests/test_policy_loop.py checks it); media trials keep them all for the sensor videos."""
+    import copy
+
+    sc = copy.deepcopy(sc)
+    sc.camera.enabled = sc.camera.enabled and "v" in modalities
+    sc.microphone.enabled = sc.microphone.enabled and "a" in modalities
+    sc.gelsight.enabled = sc.gelsight.enabled and "t" in modalities
+    if sc.gelsight.enabled:
+        n = sc.gelsight.sensor.update_rate_hz / sc.policy_rate_hz
+        if abs(n - round(n)) < 1e-9 and round(n) >= 1:
+            sc.gelsight.sensor.frame_stride = int(round(n))
+            rate = sc.gelsight.sensor.frame_rate_hz
+            if abs(rate / sc.recording.tactile_image_hz - round(rate / sc.recording.tactile_image_hz)) > 1e-9:
+                sc.recording.tactile_image_hz = rate
+    return sc.validate()
+
+
 # ------------------------------------------------------------------ one trial
 def run_trial(loop, seed: int, *, record=None, record_meshcat: bool = False):
     """One closed-loop trial on a prebuilt EpisodeLoop: (Outcome, trace dict).
@@ -272,16 +294,20 @@ class EvaluationPlan:
     method: str
     conditions: list
     jobs: list  # (condition, seed, record a video, record a replay), in submission order
-    scenario_yaml: dict  # condition -> the trial scenario as YAML (what a worker rebuilds)
+    # condition -> the trial scenario as YAML (what a worker rebuilds): with only the sensors
+    # the policy reads (lean_scenario); media_scenario_yaml: every sensor, for media trials.
+    scenario_yaml: dict
+    media_scenario_yaml: dict
     policy_kw: dict
     out: Path
 
 
 def plan_evaluation(checkpoint, base: Scenario, conditions: list[str], trials_per_condition: int, out, *,
                     seed_offset: int = EVAL_SEED_OFFSET, videos: int = 0, replays: int = 0,
-                    use_cache: bool = True, alignment: str = "auto") -> EvaluationPlan:
+                    use_cache: bool = True, alignment: str = "auto", lean: bool = True) -> EvaluationPlan:
     """Checks the input (bad values raise :class:`EvaluationError` before any worker starts),
-    creates ``out`` and lists the trials (see the module docstring)."""
+    creates ``out`` and lists the trials (see the module docstring). ``lean``: trials without
+    media run only the sensors the policy reads (:func:`lean_scenario`)."""
     from mulsa_drake.learning.checkpoint import load_checkpoint, read_meta
     from mulsa_drake.policy_system import resolve_alignment, resolve_checkpoint_path
 
@@ -304,6 +330,7 @@ def plan_evaluation(checkpoint, base: Scenario, conditions: list[str], trials_pe
     except ValueError as e:
         raise EvaluationError(str(e)) from None
     scenarios = {c: scenario_for(base, c) for c in conditions}
+    mods = meta["model_config"]["modalities"]
     src = meta.get("camera_source_wh")
     if src is not None and "v" in meta["model_config"]["modalities"]:
         # The camera renders the frames the policy learned on (a frame rendered small and one
@@ -325,7 +352,9 @@ def plan_evaluation(checkpoint, base: Scenario, conditions: list[str], trials_pe
             jobs.append((c, seed_offset + i, n < videos, n < replays))
     return EvaluationPlan(checkpoint=str(ck), meta=meta, task=base.task, method=method_label(meta),
                           conditions=list(conditions), jobs=jobs,
-                          scenario_yaml={c: dump_scenario(sc) for c, sc in scenarios.items()},
+                          scenario_yaml={c: dump_scenario(lean_scenario(sc, mods) if lean else sc)
+                                         for c, sc in scenarios.items()},
+                          media_scenario_yaml={c: dump_scenario(sc) for c, sc in scenarios.items()},
                           policy_kw={"use_cache": use_cache, "alignment": alignment}, out=outp)
 
 
@@ -351,7 +380,8 @@ def evaluate_plans(plans: list[EvaluationPlan], *, workers: int | None = None, p
     t_last = time.perf_counter()
     ctx = mp.get_context("spawn")
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=init_worker) as pool:
-        pending = {pool.submit(_run_one, plans[k].scenario_yaml[c], plans[k].checkpoint, plans[k].policy_kw,
+        pending = {pool.submit(_run_one, (plans[k].media_scenario_yaml if v or r else plans[k].scenario_yaml)[c],
+                               plans[k].checkpoint, plans[k].policy_kw,
                                seed, str(plans[k].out), v, r): k
                    for k, (c, seed, v, r) in jobs}
         while pending:

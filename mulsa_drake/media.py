@@ -77,7 +77,7 @@ class TactileRecorder:
         if "gelsight_left" not in station.systems:
             raise ValueError("the tactile recording needs the GelSight sensors (scenario.gelsight.enabled)")
         self.station = station
-        self.rate_hz = station.systems["gelsight_left"].config.update_rate_hz
+        self.rate_hz = station.systems["gelsight_left"].config.frame_rate_hz
         self.png = Path(png) if png else None
         self._writer = None
         self._video = Path(video) if video else None

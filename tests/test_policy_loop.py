@@ -274,6 +274,38 @@ def test_trials_render_the_camera_frames_the_policy_learned_on(tmp_path):
     FusionPolicySystem(tmp_path / "at", build_station(sc))
 
 
+def test_lean_trials_match_trials_with_every_sensor(tmp_path):
+    """Trials without media run only the sensors the policy reads, the GelSight computing only
+    the frames it reads (frame_stride 3 at 30 Hz): the same contact forces and the very same
+    policy outputs, tick by tick, as with every sensor at its full rate."""
+    from mulsa_drake.config import load_scenario
+    from mulsa_drake.evaluation import _loop, plan_evaluation, run_trial
+
+    sc = small_scenario(time_limit=0.9)
+    for mods, off in (("at", "camera"), ("v", "gelsight_left")):
+        _tiny_checkpoint(tmp_path / mods / "best", modalities=mods)
+        plan = plan_evaluation(tmp_path / mods, sc, ["back_flat"], 1, tmp_path / "out", alignment="scripted")
+        lean = load_scenario(data=plan.scenario_yaml["back_flat"])
+        assert lean.microphone.enabled == ("a" in mods) and lean.camera.enabled == ("v" in mods)
+        assert lean.gelsight.enabled == ("t" in mods)
+        if "t" in mods:
+            assert lean.gelsight.sensor.frame_stride == 3 and lean.gelsight.sensor.frame_rate_hz == 10.0
+        traces, logits = [], []
+        for yml in (plan.media_scenario_yaml["back_flat"], plan.scenario_yaml["back_flat"]):
+            loop = _loop(yml, plan.checkpoint, plan.policy_kw, False)
+            assert (off in loop.station.systems) == (yml is plan.media_scenario_yaml["back_flat"])
+            seen = []
+            pol = loop.policy
+            _, trace = run_trial(loop, 100000)
+            loop.run(100000, observers=[(10.0, lambda r, p=pol, s=seen: s.append(
+                np.array(p.GetOutputPort("logits").Eval(p.GetMyContextFromRoot(r)))))])
+            traces.append(trace)
+            logits.append(np.array(seen))
+        assert traces[0]["attention"] == traces[1]["attention"] and traces[0]["force"] == traces[1]["force"]
+        assert len(logits[0]) >= 9 and np.abs(logits[0]).sum() > 0
+        np.testing.assert_array_equal(logits[0], logits[1])
+
+
 def test_evaluate_bad_input(ckpt, tmp_path):
     _tiny_checkpoint(tmp_path / "pour" / "best", task="pouring")
     cases = [

@@ -56,7 +56,7 @@ class EpisodeRecorder:
         if "camera" in self.station.systems:
             obs.append((sc.camera.fps, self._camera))
         if "gelsight_left" in self.station.systems:
-            obs.append((self.station.systems["gelsight_left"].config.update_rate_hz, self._tactile))
+            obs.append((self.station.systems["gelsight_left"].config.frame_rate_hz, self._tactile))
             obs.append((sc.recording.tactile_image_hz, self._tactile_images))
         if self.audio is not None:
             obs.append((self.audio.rate_hz, self.audio))
@@ -193,7 +193,7 @@ def episode_attrs(scenario: Scenario, seed: int, outcome: Outcome, policy_name: 
         "rates": {
             "policy_hz": sc.policy_rate_hz,
             "camera_hz": sc.camera.fps if sc.camera.enabled else None,
-            "tactile_hz": sc.gelsight.sensor.update_rate_hz if sc.gelsight.enabled else None,
+            "tactile_hz": sc.gelsight.sensor.frame_rate_hz if sc.gelsight.enabled else None,
             "tactile_image_hz": sc.recording.tactile_image_hz if sc.gelsight.enabled else None,
             "tactile_pressure_scale": sc.gelsight.sensor.internal_scale,
             "audio_hz": sc.microphone.sensor.sample_rate if sc.microphone.enabled else None,

@@ -245,6 +245,8 @@ class GelSightSensor(LeafSystem):
     def _sample(self, context, state):
         t = context.get_time()
         k = int(round(t / self._period))
+        if k % self.config.frame_stride:
+            return  # not a computed frame: the outputs hold the latest one (config.frame_stride)
         frame = self.renderer.render(self.pad_contacts(context), sample_index=k, t=t)
         state.get_mutable_abstract_state(self._state_index).set_value(frame)
 

@@ -53,6 +53,11 @@ class GelSightConfig:
     """Tactile image height H in pixels (rows run along +y of the sensing frame)."""
     update_rate_hz: float = 30.0
     """Sampling rate of all outputs (periodic update); never per physics step."""
+    frame_stride: int = 1
+    """Compute only every frame_stride-th frame of update_rate_hz (``frame_rate_hz``); the
+    outputs hold it until the next one. Frames keep their sample times and indices (and so
+    their noise), so a reader at the lower rate (the 10 Hz policy) gets the very frames of the
+    full-rate sensor for 1 / frame_stride of the contact extraction."""
     pixel_size_mm: float = 0.06
     """Edge of one image pixel on the gel, mm. Default: 400 x 300 px cover 24 x 18 mm."""
     internal_scale: int = 4
@@ -111,10 +116,15 @@ class GelSightConfig:
     def __post_init__(self):
         self.validate()
 
+    @property
+    def frame_rate_hz(self) -> float:
+        """The rate frames are computed at: update_rate_hz / frame_stride."""
+        return self.update_rate_hz / self.frame_stride
+
     def validate(self) -> None:
         """Raises ValueError naming the first bad value and the allowed range."""
         for name in ("image_width", "image_height", "internal_scale", "marker_rows",
-                     "marker_cols", "noise_bank_size"):
+                     "marker_cols", "noise_bank_size", "frame_stride"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
                 _fail(name, v, "must be an integer >= 1")
