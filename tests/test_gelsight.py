@@ -8,6 +8,7 @@ against gravity with a 10 N normal preload. Diagrams are built once per module.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -273,7 +274,7 @@ def test_simulation_is_deterministic(sphere_scene, sphere_runs):
     ("noise_sigma", -0.01), ("marker_rows", 0), ("friction_coefficient", -1.0),
     ("light_elevation_deg", 95.0), ("indentation_source", "magic"),
     ("pressure_normalization", "none"), ("light_colors", ((1, 0, 0), (0, 1, 0))),
-    ("marker_darkness", 1.5), ("seed", -1),
+    ("marker_darkness", 1.5), ("seed", -1), ("frame_stride", 0), ("frame_stride", 1.5),
 ])
 def test_bad_config_raises_with_name_and_range(field, value):
     with pytest.raises(ValueError, match=field) as info:
@@ -365,6 +366,28 @@ def test_frames_are_sampled_periodically_not_per_step(sphere_scene, monkeypatch)
     sim.AdvanceTo(0.25)
     assert calls == list(range(8))  # t = 0, 1/30, ..., 7/30 over 125 physics steps
     assert sphere_scene.sensor.get_frame(sctx).sample_index == 7
+
+
+def test_frame_stride_computes_every_nth_frame_at_the_full_rate_sample_times():
+    """frame_stride 3: frames 0, 3, 6 of the 30 Hz sensor, identical to the full-rate ones
+    (same sample time, index and noise), each held until the next."""
+    images = {}
+    for stride in (1, 3):
+        scene = build_press_scene("sphere", config=dataclasses.replace(CFG, frame_stride=stride))
+        assert scene.sensor.config.frame_rate_hz == 30.0 / stride
+        ctx = scene.make_context(5.0, q0=0.0)
+        sim = Simulator(scene.diagram, ctx)
+        sctx = scene.sensor.GetMyContextFromRoot(ctx)
+        for k in range(8):
+            sim.AdvanceTo(k / 30.0 + 1e-4)
+            frame = scene.sensor.get_frame(sctx)
+            images[stride, k] = (frame.sample_index, frame.image.copy(), frame.wrench.copy())
+    for k in range(8):
+        held = 3 * (k // 3)
+        assert images[3, k][0] == held
+        np.testing.assert_array_equal(images[3, k][1], images[1, held][1])
+        np.testing.assert_array_equal(images[3, k][2], images[1, held][2])
+    assert not np.array_equal(images[1, 6][1], images[1, 0][1])  # the sphere pressed in between
 
 
 # --------------------------------------------------------------------------- image helpers
