@@ -332,7 +332,7 @@ def plan_evaluation(checkpoint, base: Scenario, conditions: list[str], trials_pe
     scenarios = {c: scenario_for(base, c) for c in conditions}
     mods = meta["model_config"]["modalities"]
     src = meta.get("camera_source_wh")
-    if src is not None and "v" in meta["model_config"]["modalities"]:
+    if src is not None and "v" in mods:
         # The camera renders the frames the policy learned on (a frame rendered small and one
         # rendered large, then both resized to the model's input, differ in their aliasing).
         for sc in scenarios.values():
