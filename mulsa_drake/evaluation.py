@@ -152,13 +152,12 @@ def lean_scenario(sc: Scenario, modalities: str) -> Scenario:
     sc.camera.enabled = sc.camera.enabled and "v" in modalities
     sc.microphone.enabled = sc.microphone.enabled and "a" in modalities
     sc.gelsight.enabled = sc.gelsight.enabled and "t" in modalities
-    if sc.gelsight.enabled:
-        n = sc.gelsight.sensor.update_rate_hz / sc.policy_rate_hz
-        if abs(n - round(n)) < 1e-9 and round(n) >= 1:
-            sc.gelsight.sensor.frame_stride = int(round(n))
-            rate = sc.gelsight.sensor.frame_rate_hz
-            if abs(rate / sc.recording.tactile_image_hz - round(rate / sc.recording.tactile_image_hz)) > 1e-9:
-                sc.recording.tactile_image_hz = rate
+    ratio = sc.gelsight.sensor.update_rate_hz / sc.policy_rate_hz
+    if sc.gelsight.enabled and round(ratio) >= 1 and abs(ratio - round(ratio)) < 1e-9:
+        sc.gelsight.sensor.frame_stride = int(round(ratio))
+        # Lean trials record nothing (media trials run every sensor), so the recording rate
+        # simply follows the frames (it must divide their rate).
+        sc.recording.tactile_image_hz = sc.gelsight.sensor.frame_rate_hz
     return sc.validate()
 
 

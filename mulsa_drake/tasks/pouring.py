@@ -426,6 +426,8 @@ def aim_action(err: float, step_x: float) -> float:
     """The x action (-1, 0, 1) that steps the stream towards the fixed cup (``err`` from
     :func:`stream_aim_error`, ``step_x`` m per action)."""
     return float(np.sign(err)) if abs(err) > AIM_DEAD_BAND * step_x else 0.0
+
+
 PREDICT_WITHIN = 15.0  # g: the expert starts predicting its stop when this close to the target
 
 
