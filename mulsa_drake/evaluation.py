@@ -336,6 +336,11 @@ def plan_evaluation(checkpoint, base: Scenario, conditions: list[str], trials_pe
         # rendered large, then both resized to the model's input, differ in their aliasing).
         for sc in scenarios.values():
             sc.camera.width, sc.camera.height = int(src[0]), int(src[1])
+    dt = meta.get("plant_time_step")
+    if dt is not None:
+        # The trials run the physics the demonstrations were recorded with.
+        for sc in scenarios.values():
+            sc.plant.time_step = float(dt)
     # Build one policy here first: a bad checkpoint / station pairing fails before any worker.
     load_checkpoint(ck)
     outp = Path(out)

@@ -41,7 +41,7 @@ from typing import Any, Callable
 import numpy as np
 
 from mulsa_drake import geometry as g
-from mulsa_drake.config import PLACEMENT_JITTER_MAX, Scenario
+from mulsa_drake.config import PLACEMENT_JITTER_MAX, ConfigError, PlantParams, Scenario
 from mulsa_drake.io import write_bytes_atomic, write_text_atomic
 
 TASKS = ("packing", "pouring")
@@ -112,6 +112,8 @@ class ReproducePreset:
     pouring_time_limit: float | None = None
     # (W, H) px the camera renders in demonstrations and trials (None: the scenario's).
     camera_wh: tuple[int, int] | None = None
+    # s, the plant's discrete time step in demonstrations and trials (None: the scenario's).
+    plant_time_step: float | None = None
     videos: int = 1  # sensor videos of the first trials of MulSA (V+A+T)
     replays: int = 1  # Meshcat HTML replays of the first trials of MulSA (V+A+T)
     # Smoke-test knobs (the tests' toy budget): cut demonstrations short and keep them even
@@ -129,6 +131,13 @@ class ReproducePreset:
             raise ReproduceError(f"camera_wh must be None or two whole numbers of pixels in [16, 4096], got {wh!r}")
         if wh is not None:
             self.camera_wh = (int(wh[0]), int(wh[1]))
+        if self.plant_time_step is not None:
+            try:
+                if isinstance(self.plant_time_step, bool):
+                    raise ConfigError(f"plant.time_step must be a positive number, got {self.plant_time_step!r}")
+                PlantParams(time_step=self.plant_time_step).validate()
+            except ConfigError as e:
+                raise ReproduceError(f"preset plant_time_step: {e}") from None
         j = self.pouring_placement_jitter
         if not (isinstance(j, (int, float)) and 0.0 <= j <= PLACEMENT_JITTER_MAX):
             raise ReproduceError(f"pouring_placement_jitter must be in [0, {PLACEMENT_JITTER_MAX:g}] m, got {j!r}")
@@ -144,12 +153,15 @@ PRESETS: dict[str, ReproducePreset] = {
                      "ResNet-18, the camera rendered at 160 x 120 and resized to 64 x 48 frames (no crop "
                      "jitter), tactile 70 x 52 cropped to "
                      "64 x 48, D = 64, MLP (256, 256), 8 epochs, 20 pouring demonstrations (10 per "
-                     "initial mass; the paper has 5), 5 closed-loop trials per packing base and 4 per "
-                     "initial mass, packing trials aligned by the scripted visual alignment, the fixed "
-                     "cup re-placed within +-15 mm between pouring demonstrations, no Table 2"),
-        # With 3 trials per condition a base's 95 % Wilson interval at 2 of 3 is [0.21, 0.94]:
-        # the findings' differences of 0.25 were left to chance. 5 and 4 fit the budget.
-        real_objects=False, packing_trials_per_base=5, pouring_trials_per_mass=4, train_quick=True,
+                     "initial mass; the paper has 5), a 3 ms plant step (default 2 ms), "
+                     "4 closed-loop trials per packing base and 4 per initial mass, packing trials "
+                     "aligned by the scripted visual alignment, the fixed cup re-placed within +-15 mm "
+                     "between pouring demonstrations, no Table 2"),
+        # 4 trials per base (16 per method) fit the 45 min budget (5 took 918 s of run 18's 50.6
+        # min); on run 18's own trials the first 4 seeds kept the same findings. A base's 95 %
+        # Wilson interval at 3 of 4 is [0.30, 0.95]: the findings compare averages over bases
+        # or pairs of bases. Pouring keeps 4 per mass: its methods differ by a gram or two.
+        real_objects=False, packing_trials_per_base=4, pouring_trials_per_mass=4, train_quick=True,
         # With 5 pouring demonstrations per initial mass the small policies stopped 6-8 g short
         # at 60 g or never poured (V+A+T 17.9 g error at 60 g); with 10 per mass, 2.8 g.
         pouring_demos=20,
@@ -159,6 +171,10 @@ PRESETS: dict[str, ReproducePreset] = {
         # The policies see 64 x 48 frames: rendered at 160 x 120 (2.5 px per frame pixel) the
         # camera costs 11 ms a frame instead of 18 (in an episode, software GL), ~9 % of a trial.
         camera_wh=(160, 120),
+        # SAP at 3 ms instead of 2: the experts still succeed (8 packing and 4 pouring seeds);
+        # a trial costs 12 % (packing) and 5 % (pouring) less CPU; at 4 ms the held cup or peg
+        # slips out of the grasp (session 14). The trials run the demonstrations' time step.
+        plant_time_step=0.003,
         # The small policies' learned alignment ends 7-13 mm (median) off the pocket and decides
         # trials by their start; aligned by the heuristic (the paper's A+T protocol) the
         # methods are compared where the paper's findings lie, at the contact (docs/reproduce.md,
@@ -262,6 +278,8 @@ def _scenario(task: str, base: Scenario | None, preset: ReproducePreset) -> Scen
     sc.task = "pouring" if task == "pouring" else "packing"
     if preset.camera_wh is not None:
         sc.camera.width, sc.camera.height = preset.camera_wh
+    if preset.plant_time_step is not None:
+        sc.plant.time_step = float(preset.plant_time_step)
     return sc
 
 

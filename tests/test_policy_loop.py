@@ -274,6 +274,23 @@ def test_trials_render_the_camera_frames_the_policy_learned_on(tmp_path):
     FusionPolicySystem(tmp_path / "at", build_station(sc))
 
 
+def test_trials_run_the_plant_time_step_of_the_demonstrations(tmp_path):
+    """A checkpoint records its demonstrations' plant time step: the evaluation plan's trials
+    (lean and with media) run it, whatever the base scenario says; without it, the base's."""
+    from mulsa_drake.config import load_scenario
+    from mulsa_drake.evaluation import plan_evaluation
+
+    sc = small_scenario(time_limit=0.5)
+    assert sc.plant.time_step == 0.002
+    _tiny_checkpoint(tmp_path / "ck" / "best", modalities="at", extra={"plant_time_step": 0.003})
+    plan = plan_evaluation(tmp_path / "ck", sc, ["back_flat", "left_flat"], 1, tmp_path / "out")
+    for yaml in (*plan.scenario_yaml.values(), *plan.media_scenario_yaml.values()):
+        assert load_scenario(data=yaml).plant.time_step == 0.003
+    _tiny_checkpoint(tmp_path / "old" / "best", modalities="at")
+    plan = plan_evaluation(tmp_path / "old", sc, ["back_flat"], 1, tmp_path / "out2")
+    assert load_scenario(data=plan.scenario_yaml["back_flat"]).plant.time_step == 0.002
+
+
 def test_lean_trials_match_trials_with_every_sensor(tmp_path):
     """Trials without media run only the sensors the policy reads, the GelSight computing only
     the frames it reads (frame_stride 3 at 30 Hz): the same contact forces and the very same

@@ -68,6 +68,16 @@ def test_toy_reproduction_writes_the_report(toy_run):
         assert read_meta(out / "runs" / task / "mulsa_vat" / "best.json")["camera_source_wh"] == [48, 36]
     video_ep = next(iter(Dataset.open(out / "eval" / "packing" / "mulsa_vat" / "episodes").episodes()))
     assert video_ep.group()["observation.images.camera"].shape[1:3] == (36, 48)
+    # The preset's plant time step (small_scenario keeps the default 2 ms): the demonstrations
+    # are recorded with it, the checkpoints record it, and the trials run it again.
+    from mulsa_drake.config import load_scenario
+
+    assert TOY.plant_time_step == 0.003
+    for task in ("packing", "pouring"):
+        for e in Dataset.open(out / "data" / task).episodes():
+            assert load_scenario(data=e.attrs["scenario"]).plant.time_step == 0.003
+        assert read_meta(out / "runs" / task / "mulsa_v" / "best.json")["plant_time_step"] == 0.003
+    assert load_scenario(data=video_ep.attrs["scenario"]).plant.time_step == 0.003
     assert len(rep.findings) == 4 and all(isinstance(h, bool) for _, h, _ in rep.findings)
     for f in ("figures/packing_methods.png", "figures/pouring_methods.png", "figures/fig5_packing.png"):
         assert (out / f).stat().st_size > 2000, f
@@ -161,6 +171,10 @@ def test_bad_input_is_refused(tmp_path):
     for wh in ((160,), (160, 0), (160.5, 120)):
         with pytest.raises(ReproduceError, match=r"camera_wh must be None or two whole numbers of pixels"):
             dataclasses.replace(PRESETS["quick"], camera_wh=wh)
+    for dt, frag in ((0.0, "must be a positive number, got 0.0"), (True, "must be a positive number, got True"),
+                     (0.01, r"plant.time_step=0.01 s is too coarse")):
+        with pytest.raises(ReproduceError, match=f"preset plant_time_step: .*{frag}"):
+            dataclasses.replace(PRESETS["quick"], plant_time_step=dt)
     r = subprocess.run([sys.executable, "-m", "mulsa_drake.cli", "reproduce", "--task", "packing", "--quick",
                         "--methods", "nope", "--out", str(tmp_path / "r")], capture_output=True, text=True)
     assert r.returncode == 2 and "invalid choice: 'nope'" in r.stderr

@@ -25,6 +25,17 @@ def _ee_pose6(tcp_pose7: np.ndarray) -> np.ndarray:
     return out
 
 
+def _recorded_time_step(scenario_yaml) -> float | None:
+    """plant.time_step (s) of an episode's recorded scenario (None: not recorded)."""
+    import yaml
+
+    if not scenario_yaml:
+        return None
+    raw = yaml.safe_load(scenario_yaml) or {}
+    dt = (raw.get("plant") or {}).get("time_step") if isinstance(raw, dict) else None
+    return None if dt is None else float(dt)
+
+
 def load_training_episodes(path: str | Path, *, task: str | None = None, camera_wh=None, tactile_wh=None,
                            include_failed: bool = False) -> list[Episode]:
     """Reads a dataset's episodes as ``Episode`` objects for training.
@@ -63,7 +74,7 @@ def load_training_episodes(path: str | Path, *, task: str | None = None, camera_
             audio=g["observation.audio"][...].astype(np.float32), audio_rate=rate,
             action_times=g["action.timestamp"][...], action=g["action"][...].astype(np.int8),
             proprio={"ee_pose": _ee_pose6(g["observation.state.tcp_pose"][...])},
-            camera_source_wh=source_wh,
+            camera_source_wh=source_wh, plant_time_step=_recorded_time_step(rec.attrs.get("scenario")),
         ))
     if not episodes:
         raise DatasetError(f"dataset {str(path)!r} has no successful episodes to train on")

@@ -398,6 +398,12 @@ class WindowDataset(torch.utils.data.Dataset):
         return next(iter(sizes)) if len(sizes) == 1 else None
 
     @property
+    def plant_time_step(self) -> float | None:
+        """s, the plant time step every episode was recorded with (None: unknown or mixed)."""
+        steps = {e.plant_time_step for e in self.episodes}
+        return next(iter(steps)) if len(steps) == 1 else None
+
+    @property
     def hash(self) -> str:
         if self._hash is None:
             self._hash = dataset_hash(self.episodes)

@@ -94,6 +94,7 @@ class Episode:
         proprio: optional extra arrays at ``action_times`` (e.g. ``"ee_pose"`` (K, 6) used by
             the auxiliary pose head). Ignored otherwise.
         camera_source_wh: (W, H) px of the recorded camera frames (before a resize on load).
+        plant_time_step: s, the recording's plant time step (None: unknown).
     """
 
     task: str
@@ -112,6 +113,9 @@ class Episode:
     # (W, H) px of the camera frames as recorded, before any resize on load (None: unknown).
     # Checkpoints keep it so that closed-loop trials render the frames the policy learned on.
     camera_source_wh: tuple[int, int] | None = None
+    # s, the discrete time step of the plant the episode was recorded with (None: unknown);
+    # checkpoints keep it so that closed-loop trials run the physics the demonstrations had.
+    plant_time_step: float | None = None
 
     def __post_init__(self) -> None:
         self.validate()

@@ -195,7 +195,12 @@ class _WeightedBatchNormFn(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x, w, gamma, beta, eps):
         wn = (w / w.sum()).to(x.dtype)
-        var_u, mean_u = torch.var_mean(x, dim=(2, 3), unbiased=False)  # (U, C)
+        # Two-pass per-sample statistics: torch.var_mean over the spatial dims is 5-7x slower
+        # on one CPU thread (it was a fifth of a training step), to within fp32 rounding the same.
+        mean_u = x.mean(dim=(2, 3))  # (U, C)
+        xc = x - mean_u[:, :, None, None]
+        var_u = (xc * xc).mean(dim=(2, 3))
+        del xc
         mean = (wn[:, None] * mean_u).sum(0)
         var = (wn[:, None] * (var_u + (mean_u - mean).square())).sum(0)
         invstd = torch.rsqrt(var + eps)
@@ -213,7 +218,7 @@ class _WeightedBatchNormFn(torch.autograd.Function):
         u, c, h, wd = x.shape
         n = w.sum().to(x.dtype) * (h * wd)
         sg_u = gy.sum(dim=(2, 3))  # (U, C)
-        sgx_u = torch.einsum("uchw,uchw->uc", gy, x)
+        sgx_u = (gy * x).sum(dim=(2, 3))  # (U, C); einsum takes 2-8x longer on CPU
         sum_g = sg_u.sum(0)
         sum_gxh = invstd * (sgx_u.sum(0) - mean * sum_g)
         k = gamma * invstd  # (C,)

@@ -412,7 +412,8 @@ def _train(config: TrainConfig, data, out: Path, resume: bool, overwrite: bool,
                   extra={"split": {"train": [e.episode_id for e in train_ds.episodes],
                                    "val": [] if val_ds is None else
                                    [e.episode_id for e in val_ds.episodes]},
-                         "camera_source_wh": None if ds.camera_source_wh is None else list(ds.camera_source_wh)})
+                         "camera_source_wh": None if ds.camera_source_wh is None else list(ds.camera_source_wh),
+                         "plant_time_step": ds.plant_time_step})
     if resuming:
         ck = load_checkpoint(last, expected_config=mcfg, expected_window=config.window)
         model.load_state_dict(ck.model.state_dict())
