@@ -7,6 +7,11 @@
    machine load. Medians over the timed steps.
 2. Single-observation inference latency on one core (torch.set_num_threads(1)) of the
    streaming policy with and without the per-frame embedding cache.
+3. The weighted BatchNorm's per-sample statistics on one thread, at the quick small CNN's
+   four activation shapes for a batch of distinct frames: ``torch.var_mean`` and
+   ``einsum`` (before session 14) against the two-pass mean / centred square and the
+   product sum that ``_WeightedBatchNormFn`` uses, interleaved, medians, with the largest
+   relative difference of the variances.
 
 Data: synthetic episodes at the real sensor resolutions (camera 320 x 240, GelSight
 400 x 300, audio 44.1 kHz). Usage::
@@ -31,7 +36,13 @@ from mulsa_drake.learning.dataset import (
 )
 from mulsa_drake.learning.episode import synthetic_episode
 from mulsa_drake.learning.inference import StreamingPolicy
-from mulsa_drake.learning.models import build_model, count_parameters, policy_loss
+from mulsa_drake.learning.models import (
+    build_model,
+    count_parameters,
+    per_sample_dot,
+    per_sample_mean_var,
+    policy_loss,
+)
 from mulsa_drake.learning.train import available_cores, make_train_config, resolve_device
 
 
@@ -123,6 +134,38 @@ def bench_latency(name, cfg, episodes, ticks):
     return dict(config=name, **res)
 
 
+def _stats_before(x, gy):
+    """The weighted BatchNorm's statistics as computed before session 14."""
+    var_u, mean_u = torch.var_mean(x, dim=(2, 3), unbiased=False)
+    return mean_u, var_u, torch.einsum("uchw,uchw->uc", gy, x)
+
+
+def _stats_now(x, gy):
+    return (*per_sample_mean_var(x), per_sample_dot(gy, x))
+
+
+def bench_batchnorm_stats(frames: int, reps: int) -> list[dict]:
+    """Rows per activation shape: ms of the statistics before / now (see the docstring)."""
+    torch.set_num_threads(1)
+    rows = []
+    g = torch.Generator().manual_seed(0)
+    for c, h, w in ((16, 24, 32), (32, 12, 16), (64, 6, 8), (64, 3, 4)):
+        x = torch.relu(torch.randn(frames, c, h, w, generator=g)) * 2.0 + 0.1
+        gy = torch.randn(frames, c, h, w, generator=g)
+        times = {"before": [], "now": []}
+        for _ in range(reps):
+            for name, fn in (("before", _stats_before), ("now", _stats_now)):
+                t0 = time.perf_counter()
+                fn(x, gy)
+                times[name].append(time.perf_counter() - t0)
+        ref = torch.var_mean(x.double(), dim=(2, 3), unbiased=False)[0]
+        err = {k: float(((f(x, gy)[1].double() - ref).abs() / ref.abs().clamp_min(1e-12)).max())
+               for k, f in (("before", _stats_before), ("now", _stats_now))}
+        rows.append({"shape": (frames, c, h, w), "before_ms": 1e3 * statistics.median(times["before"]),
+                     "now_ms": 1e3 * statistics.median(times["now"]), "rel_err": err})
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=3, help="timed steps per mode and config")
@@ -134,7 +177,12 @@ def main() -> None:
     ap.add_argument("--device", default="cpu", help="training device: cpu, cuda or auto")
     ap.add_argument("--threads", type=int, default=None, help="training threads (all cores)")
     ap.add_argument("--json", default=None, help="also write the results to this JSON file")
+    ap.add_argument("--bn-frames", type=int, default=300, help="distinct frames in the BatchNorm rows")
+    ap.add_argument("--bn-only", action="store_true", help="only the BatchNorm statistics table")
     args = ap.parse_args()
+    if args.bn_only:
+        print_batchnorm(bench_batchnorm_stats(args.bn_frames, 20))
+        return
     device = resolve_device(args.device)
     threads = args.threads or available_cores()
     p0 = cpu_pressure()
@@ -173,10 +221,23 @@ def main() -> None:
     for r in lat_rows:
         print(f"{r['config']:<7} {r['uncached'] * 1e3:>12.1f} {r['cached'] * 1e3:>19.1f} "
               f"{r['uncached'] / r['cached']:>8.2f}x")
+    bn_rows = bench_batchnorm_stats(args.bn_frames, 20)
+    print_batchnorm(bn_rows)
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"training": train_rows, "latency": lat_rows,
+            json.dump({"training": train_rows, "latency": lat_rows, "batchnorm": bn_rows,
                        "device": str(device), "threads": threads}, f, indent=1)
+
+
+def print_batchnorm(rows: list[dict]) -> None:
+    print("\nWeighted BatchNorm statistics, 1 thread, median of 20 interleaved repetitions "
+          "(mean, variance and sum(g x) per sample and channel)")
+    print(f"{'activation (U, C, H, W)':<24} {'var_mean+einsum ms':>19} {'two-pass ms':>12} {'speed-up':>9} "
+          f"{'rel. err before / now':>22}")
+    for r in rows:
+        e = r["rel_err"]
+        print(f"{str(r['shape']):<24} {r['before_ms']:>19.2f} {r['now_ms']:>12.2f} "
+              f"{r['before_ms'] / r['now_ms']:>8.2f}x {e['before']:>11.1e} / {e['now']:.1e}")
 
 
 if __name__ == "__main__":

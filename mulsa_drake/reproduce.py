@@ -153,15 +153,14 @@ PRESETS: dict[str, ReproducePreset] = {
                      "ResNet-18, the camera rendered at 160 x 120 and resized to 64 x 48 frames (no crop "
                      "jitter), tactile 70 x 52 cropped to "
                      "64 x 48, D = 64, MLP (256, 256), 8 epochs, 20 pouring demonstrations (10 per "
-                     "initial mass; the paper has 5), a 3 ms plant step (default 2 ms), "
-                     "4 closed-loop trials per packing base and 4 per initial mass, packing trials "
-                     "aligned by the scripted visual alignment, the fixed cup re-placed within +-15 mm "
-                     "between pouring demonstrations, no Table 2"),
-        # 4 trials per base (16 per method) fit the 45 min budget (5 took 918 s of run 18's 50.6
-        # min); on run 18's own trials the first 4 seeds kept the same findings. A base's 95 %
-        # Wilson interval at 3 of 4 is [0.30, 0.95]: the findings compare averages over bases
-        # or pairs of bases. Pouring keeps 4 per mass: its methods differ by a gram or two.
-        real_objects=False, packing_trials_per_base=4, pouring_trials_per_mass=4, train_quick=True,
+                     "initial mass; the paper has 5), 4 closed-loop trials per packing base and 3 per "
+                     "initial mass, packing trials aligned by the scripted visual alignment, the fixed "
+                     "cup re-placed within +-15 mm between pouring demonstrations, no Table 2"),
+        # 4 trials per base (16 per method) and 3 per initial mass (6) fit the 45 min budget (5
+        # and 4 took 1483 s of run 18's 50.6 min); on run 18's own trials the first 4 and 3
+        # seeds kept the same findings. A base's 95 % Wilson interval at 3 of 4 is [0.30, 0.95]:
+        # the findings compare averages over bases or pairs of bases.
+        real_objects=False, packing_trials_per_base=4, pouring_trials_per_mass=3, train_quick=True,
         # With 5 pouring demonstrations per initial mass the small policies stopped 6-8 g short
         # at 60 g or never poured (V+A+T 17.9 g error at 60 g); with 10 per mass, 2.8 g.
         pouring_demos=20,
@@ -171,10 +170,12 @@ PRESETS: dict[str, ReproducePreset] = {
         # The policies see 64 x 48 frames: rendered at 160 x 120 (2.5 px per frame pixel) the
         # camera costs 11 ms a frame instead of 18 (in an episode, software GL), ~9 % of a trial.
         camera_wh=(160, 120),
-        # SAP at 3 ms instead of 2: the experts still succeed (8 packing and 4 pouring seeds);
-        # a trial costs 12 % (packing) and 5 % (pouring) less CPU; at 4 ms the held cup or peg
-        # slips out of the grasp (session 14). The trials run the demonstrations' time step.
-        plant_time_step=0.003,
+        # The plant keeps the scenario's 2 ms step (plant_time_step None). At 3 ms the experts
+        # still succeed and a demonstration costs 10-15 % less CPU, but the held peg turns in
+        # the grasp by SAP's regularised creep, which grows with the step, and that turn is
+        # the flat bumps' touch cue: in run 20 (3 ms) V+A+T and A+T passed the back flat bump
+        # 1 of 4 times (run 18, 2 ms: 4 and 5 of 5). One run each, but physics comes first
+        # (session 14). At 4 ms the peg or cup slips out of the grasp at once.
         # The small policies' learned alignment ends 7-13 mm (median) off the pocket and decides
         # trials by their start; aligned by the heuristic (the paper's A+T protocol) the
         # methods are compared where the paper's findings lie, at the contact (docs/reproduce.md,

@@ -207,6 +207,24 @@ def test_shear_traction_is_limited_by_friction():
     assert marker_x[2] == pytest.approx(u_cap, rel=0.02)
 
 
+def test_a_twisted_patch_inside_one_texel_stays_finite():
+    """A contact patch smaller than one texel under torsion: its traction field's polar moment
+    is at least one texel's (before, J was a rounding residue and the traction overflowed, as in a
+    pouring demonstration of session 14). Markers stay finite and within the gel's thickness."""
+    cfg = GelSightConfig(blur_sigma_mm=0.0, noise_sigma=0.0)
+    r = GelSightRenderer(cfg)
+    a = r.pc_m
+    F = np.array([0, 0, 2e-3, 0.05, 0.0, -0.5])  # 2 mN m of torsion, 50 mN of shear, 0.5 N normal
+    tri = np.array([[-0.1 * a, -0.1 * a, 0], [0.1 * a, -0.1 * a, 0], [0, 0.1 * a, 0]])
+    for i, j in ((0, 0), (0, 7), (10, 14), (60, 70)):
+        V = tri + [r.xc[j], r.yc[i], 0.0]
+        with np.errstate(all="raise"):
+            frame = r.render([PadContact(F_So_S=F, vertices_S=V, pressures=np.full(3, 2e4),
+                                         triangles=np.array([[0, 1, 2]]))])
+        assert np.isfinite(frame.markers).all()
+        assert np.abs(frame.markers).max() < cfg.gel_thickness_m * 1e3
+
+
 # ------------------------------------------------------------------------ 4. line contact
 @pytest.mark.parametrize("angle_deg", [30.0, -55.0])
 def test_cylinder_stripe_orientation(angle_deg):

@@ -245,6 +245,24 @@ def test_frame_shared_equals_naive_encoding(small_dataset, method, encoder):
                                    rtol=1e-9, atol=1e-10)
 
 
+def test_batchnorm_statistics_match_torch():
+    """The weighted BatchNorm's two-pass per-sample statistics are torch.var_mean's (and its
+    product sum einsum's) to rounding, also for activations far from zero mean."""
+    from mulsa_drake.learning.models import per_sample_dot, per_sample_mean_var
+
+    g = torch.Generator().manual_seed(3)
+    x = torch.randn(7, 5, 6, 8, generator=g, dtype=torch.float64) * 0.01 + 40.0
+    gy = torch.randn(7, 5, 6, 8, generator=g, dtype=torch.float64)
+    var, mean = torch.var_mean(x, dim=(2, 3), unbiased=False)
+    m, v = per_sample_mean_var(x)
+    torch.testing.assert_close(m, mean, rtol=1e-14, atol=0)
+    torch.testing.assert_close(v, var, rtol=1e-9, atol=0)
+    assert float(v.min()) > 5e-5  # the 1e-4 variance, not lost to cancellation
+    torch.testing.assert_close(per_sample_dot(gy, x), torch.einsum("uchw,uchw->uc", gy, x), rtol=1e-12, atol=1e-12)
+    m32, v32 = per_sample_mean_var(x.float())
+    torch.testing.assert_close(v32.double(), var, rtol=2e-3, atol=0)
+
+
 def test_class_weights_inverse_frequency():
     counts = np.zeros(27, int)
     counts[[0, 13, 26]] = [10, 30, 60]

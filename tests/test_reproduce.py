@@ -18,7 +18,7 @@ TOY = dataclasses.replace(
     packing_demos_per_base=1, pouring_demos=2, packing_trials_per_base=1, pouring_trials_per_mass=1,
     train=dict(**TINY_WINDOW, **TINY_MODEL, epochs=1, num_threads=1, progress=False),
     demo_time_limit=1.5, keep_failed=True, packing_time_limit=0.6, pouring_time_limit=0.6, videos=1, replays=0,
-    pouring_placement_jitter=0.01, camera_wh=(48, 36))
+    pouring_placement_jitter=0.01, camera_wh=(48, 36), plant_time_step=0.003)
 
 
 @pytest.fixture(scope="module")
@@ -72,7 +72,7 @@ def test_toy_reproduction_writes_the_report(toy_run):
     # are recorded with it, the checkpoints record it, and the trials run it again.
     from mulsa_drake.config import load_scenario
 
-    assert TOY.plant_time_step == 0.003
+    assert PRESETS["quick"].plant_time_step is None and TOY.plant_time_step == 0.003
     for task in ("packing", "pouring"):
         for e in Dataset.open(out / "data" / task).episodes():
             assert load_scenario(data=e.attrs["scenario"]).plant.time_step == 0.003

@@ -182,6 +182,21 @@ class ModelConfig:
 
 # ---------------------------------------------------------------- building blocks
 
+def per_sample_mean_var(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(U, C, H, W) -> the spatial mean and biased variance per sample and channel, (U, C) each,
+    in two passes (mean, then the centred square): to fp32 rounding what ``torch.var_mean``
+    gives, 5-7x faster on one CPU thread (var_mean was a fifth of a training step;
+    ``benchmarks/bench_training.py``)."""
+    mean_u = x.mean(dim=(2, 3))
+    xc = x - mean_u[:, :, None, None]
+    return mean_u, (xc * xc).mean(dim=(2, 3))
+
+
+def per_sample_dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """sum over H, W of a * b, (U, C); ``einsum("uchw,uchw->uc")`` takes 2-8x longer on CPU."""
+    return (a * b).sum(dim=(2, 3))
+
+
 class _WeightedBatchNormFn(torch.autograd.Function):
     """Training-mode batch norm with per-sample weights w (sample u counts w_u times).
 
@@ -195,12 +210,7 @@ class _WeightedBatchNormFn(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x, w, gamma, beta, eps):
         wn = (w / w.sum()).to(x.dtype)
-        # Two-pass per-sample statistics: torch.var_mean over the spatial dims is 5-7x slower
-        # on one CPU thread (it was a fifth of a training step), to within fp32 rounding the same.
-        mean_u = x.mean(dim=(2, 3))  # (U, C)
-        xc = x - mean_u[:, :, None, None]
-        var_u = (xc * xc).mean(dim=(2, 3))
-        del xc
+        mean_u, var_u = per_sample_mean_var(x)
         mean = (wn[:, None] * mean_u).sum(0)
         var = (wn[:, None] * (var_u + (mean_u - mean).square())).sum(0)
         invstd = torch.rsqrt(var + eps)
@@ -218,7 +228,7 @@ class _WeightedBatchNormFn(torch.autograd.Function):
         u, c, h, wd = x.shape
         n = w.sum().to(x.dtype) * (h * wd)
         sg_u = gy.sum(dim=(2, 3))  # (U, C)
-        sgx_u = (gy * x).sum(dim=(2, 3))  # (U, C); einsum takes 2-8x longer on CPU
+        sgx_u = per_sample_dot(gy, x)  # (U, C)
         sum_g = sg_u.sum(0)
         sum_gxh = invstd * (sgx_u.sum(0) - mean * sum_g)
         k = gamma * invstd  # (C,)

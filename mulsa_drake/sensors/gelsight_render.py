@@ -678,7 +678,11 @@ class GelSightRenderer:
             m_c = t_So[2] - (cx * f[1] - cy * f[0])  # torsion about the normal at the centroid
             rx, ry = self.xc - cx, self.yc - cy
             J = float(p_cols @ (rx * rx) + p_rows @ (ry * ry)) * self.area_c
-            kt = m_c / J if J > 0 else 0.0
+            # A texel is a square, not a point: no pressure field on the grid has a polar
+            # moment below one texel's, P A / 6. Without the floor a patch in a single texel
+            # left J a rounding residue (~1e-38 m^4) and the torsion traction overflowed.
+            J = max(J, P * self.area_c / 6.0)
+            kt = m_c / J
             pk = p * np.float32(kt)
             tau[0] += p * np.float32(f[0] / P) - pk * ry.astype(np.float32)[:, None]
             tau[1] += p * np.float32(f[1] / P) + pk * rx.astype(np.float32)[None, :]
