@@ -11,7 +11,7 @@
    four activation shapes for a batch of distinct frames: ``torch.var_mean`` and
    ``einsum`` (before session 14) against the two-pass mean / centred square and the
    product sum that ``_WeightedBatchNormFn`` uses, interleaved, medians, with the largest
-   relative difference of the variances.
+   error of the variances (against float64) relative to var + eps.
 
 Data: synthetic episodes at the real sensor resolutions (camera 320 x 240, GelSight
 400 x 300, audio 44.1 kHz). Usage::
@@ -159,7 +159,9 @@ def bench_batchnorm_stats(frames: int, reps: int) -> list[dict]:
                 fn(x, gy)
                 times[name].append(time.perf_counter() - t0)
         ref = torch.var_mean(x.double(), dim=(2, 3), unbiased=False)[0]
-        err = {k: float(((f(x, gy)[1].double() - ref).abs() / ref.abs().clamp_min(1e-12)).max())
+        # Relative to what BatchNorm divides by, var + eps (eps = 1e-5): a near-constant sample
+        # has a variance near 0 whose own relative error means nothing.
+        err = {k: float(((f(x, gy)[1].double() - ref).abs() / (ref + 1e-5)).max())
                for k, f in (("before", _stats_before), ("now", _stats_now))}
         rows.append({"shape": (frames, c, h, w), "before_ms": 1e3 * statistics.median(times["before"]),
                      "now_ms": 1e3 * statistics.median(times["now"]), "rel_err": err})
@@ -233,11 +235,11 @@ def print_batchnorm(rows: list[dict]) -> None:
     print("\nWeighted BatchNorm statistics, 1 thread, median of 20 interleaved repetitions "
           "(mean, variance and sum(g x) per sample and channel)")
     print(f"{'activation (U, C, H, W)':<24} {'var_mean+einsum ms':>19} {'two-pass ms':>12} {'speed-up':>9} "
-          f"{'rel. err before / now':>22}")
+          f"{'err / (var + eps) before / now':>31}")
     for r in rows:
         e = r["rel_err"]
         print(f"{str(r['shape']):<24} {r['before_ms']:>19.2f} {r['now_ms']:>12.2f} "
-              f"{r['before_ms'] / r['now_ms']:>8.2f}x {e['before']:>11.1e} / {e['now']:.1e}")
+              f"{r['before_ms'] / r['now_ms']:>8.2f}x {e['before']:>20.1e} / {e['now']:.1e}")
 
 
 if __name__ == "__main__":
