@@ -133,8 +133,6 @@ class ReproducePreset:
             self.camera_wh = (int(wh[0]), int(wh[1]))
         if self.plant_time_step is not None:
             try:
-                if isinstance(self.plant_time_step, bool):
-                    raise ConfigError(f"plant.time_step must be a positive number, got {self.plant_time_step!r}")
                 PlantParams(time_step=self.plant_time_step).validate()
             except ConfigError as e:
                 raise ReproduceError(f"preset plant_time_step: {e}") from None

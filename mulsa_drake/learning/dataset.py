@@ -394,14 +394,17 @@ class WindowDataset(torch.utils.data.Dataset):
     def camera_source_wh(self) -> tuple[int, int] | None:
         """(W, H) px of the recorded camera frames when every episode gives the same one
         (None: unknown or mixed)."""
-        sizes = {e.camera_source_wh for e in self.episodes}
-        return next(iter(sizes)) if len(sizes) == 1 else None
+        return self._shared("camera_source_wh")
 
     @property
     def plant_time_step(self) -> float | None:
         """s, the plant time step every episode was recorded with (None: unknown or mixed)."""
-        steps = {e.plant_time_step for e in self.episodes}
-        return next(iter(steps)) if len(steps) == 1 else None
+        return self._shared("plant_time_step")
+
+    def _shared(self, name: str):
+        """The episodes' common value of a recording attribute (None: unknown or mixed)."""
+        values = {getattr(e, name) for e in self.episodes}
+        return next(iter(values)) if len(values) == 1 else None
 
     @property
     def hash(self) -> str:
