@@ -63,19 +63,24 @@ def test_expert_rejects_bad_settings(packing_scenario_factory):
                          ({"align_noise": -0.001}, "align_noise must be >= 0 m, got -0.001"),
                          ({"response": "wiggle"}, "unknown response 'wiggle'; allowed: "),
                          ({"response_noise_prob": 1.5}, r"response_noise_prob must be in \[0, 1\], got 1.5"),
-                         ({"response_noise_ticks": 0}, "response_noise_ticks must be >= 1, got 0")):
+                         ({"response_noise_ticks": 0}, r"response_noise_ticks must be a whole number >= 1 .*got 0"),
+                         ({"response_noise_ticks": (5, 2)}, r"1 <= low <= high, got \(5, 2\)"),
+                         ({"response_noise_ticks": 2.5}, "got 2.5")):
         with pytest.raises(ValueError, match=fragment):
             packing.ScriptedPackingPolicy(scene, **kw)
 
 
 def test_dart_perturbed_response_runs_and_the_label_stays_the_experts(packing_scenario_factory):
     """A perturbed response goes a wrong lateral way for ``response_noise_ticks`` ticks
-    while the label (``expert_action``, what the recorder stores as ``action``) is the
-    expert's slide -x off the back shelf; the expert still inserts."""
+    (here drawn from 10-15, up to 1.5 s) while the label (``expert_action``, what the
+    recorder stores as ``action``) is the expert's slide -x off the back shelf; the expert
+    still inserts, its way back under the same light load."""
     from mulsa_drake.data.recorder import EpisodeRecorder
 
+    lo, hi = 10, 15
     loop = _loop(packing_scenario_factory("back_flat"),
-                 lambda st: packing.make_expert(st, noise_prob=0.0, response_noise_prob=1.0))
+                 lambda st: packing.make_expert(st, noise_prob=0.0, response_noise_prob=1.0,
+                                                response_noise_ticks=(lo, hi)))
     rec = EpisodeRecorder(loop)
     outcome = loop.run(SEEDS[0], on_tick=rec.on_tick, observers=rec.observers())
     assert outcome.success, outcome
@@ -83,10 +88,14 @@ def test_dart_perturbed_response_runs_and_the_label_stays_the_experts(packing_sc
     lab, ex = arrays["action"].astype(int), arrays["action.executed"].astype(int)
     differ = np.flatnonzero((lab != ex).any(1))
     k = differ[0]
-    assert differ[:3].tolist() == [k, k + 1, k + 2]
-    assert (lab[k:k + 3, :2] == [-1, 0]).all()  # the label: the back-flat response
+    n = int(np.argmax(np.diff(np.append(differ, -1)) != 1)) + 1  # the first run of perturbed ticks
+    assert lo <= n <= hi and differ[:n].tolist() == list(range(k, k + n))
+    assert (lab[k:k + n, :2] == [-1, 0]).all()  # the label: the back-flat response
     wrong = ex[k, :2]
-    assert (ex[k:k + 3, :2] == wrong).all() and np.abs(wrong).sum() == 1 and tuple(wrong) != (-1, 0)
+    assert (ex[k:k + n, :2] == wrong).all() and np.abs(wrong).sum() == 1 and tuple(wrong) != (-1, 0)
+    # The wrong way keeps the light load (the regulation is the expert's) and the peg upright.
+    assert arrays["privileged.force"][k:k + n].max() < 10.0
+    assert arrays["privileged.tilt_deg"][k:k + n].max() < 5.0
     np.testing.assert_array_equal(ex[:, 2], lab[:, 2])  # the load regulation is the expert's
     assert lab[k - 1].tolist() == [0, 0, -1]  # the response's first tick: descending until then
     # Without perturbations the label is what ran.

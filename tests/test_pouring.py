@@ -469,3 +469,44 @@ def test_run_pouring_json_contract():
     assert record["task"] == "pouring" and record["initial_mass"] == 100.0 and record["seed"] == 2
     assert record["error_g"] == pytest.approx(abs(record["poured_g"] - 40.0), abs=2e-3)
     assert record["error_g"] <= 1.5 and record["spilled_g"] == 0.0 and record["success"] is True
+
+
+def test_dart_tilt_back_before_the_flow_keeps_the_experts_label_and_pour():
+    """A perturbed pour tilts back for ``tilt_noise_ticks`` ticks before any bead has flowed
+    while the label stays the expert's tilt-on (what a policy that returned too early must
+    learn); the cup loses no bead meanwhile and the expert still pours within its bound."""
+    st = build_station(_scenario(60.0))
+    n = pouring.TILT_NOISE_TICKS[0]
+    loop = EpisodeLoop(st, pouring.make_expert(st, tilt_noise_prob=1.0, tilt_noise_ticks=n),
+                       pouring.PouringTask(st.scenario))
+    d = loop.diagram
+    rows = []
+
+    def tick(ctx):
+        m = loop.task.measure(st, ctx)
+        rows.append((*d.GetOutputPort("policy.expert_action").Eval(ctx), *d.GetOutputPort("policy.action").Eval(ctx),
+                     m["scale_g"], m["held_g"], m["tilt_deg"]))
+
+    out = loop.run(EXPERT_SEEDS[0], on_tick=tick)
+    r = np.asarray(rows)
+    assert out.reason in ("poured", "off_target") and out.info["error_g"] <= 1.5, out.info
+    np.testing.assert_array_equal(r[:, 0], r[:, 2])  # x: the expert's own throughout
+    differ = np.flatnonzero(r[:, 1] != r[:, 3])
+    k = differ[0]
+    assert differ.tolist() == list(range(k, k + n))  # one burst of n ticks
+    assert (r[k:k + n, 1] == 1).all() and (r[k:k + n, 3] == -1).all()
+    assert r[k + n - 1, 6] < r[k - 1, 6] - 0.5  # it did tilt back (deg; the arm lags the command) ...
+    assert (r[:k + n, 4] == 0).all() and (r[:k + n, 5] == 60.0).all()  # ... before any bead left the cup
+    # Unperturbed, the label is what ran.
+    plain = pouring.make_expert(st, tilt_noise_prob=0.0)
+    assert plain._initial_memory(0)["back_at"] is None
+
+
+@pytest.mark.parametrize("kw, fragment", [
+    ({"tilt_noise_prob": -0.1}, r"tilt_noise_prob must be in \[0, 1\], got -0.1"),
+    ({"tilt_noise_ticks": (20, 5)}, r"tilt_noise_ticks must be a whole number >= 1 or \(low, high\) .*got \(20, 5\)"),
+    ({"tilt_noise_ticks": True}, "tilt_noise_ticks .*got True")])
+def test_pouring_expert_rejects_bad_perturbations(kw, fragment):
+    st = build_station(_scenario(100.0, test_trial=False))
+    with pytest.raises(ValueError, match=fragment):
+        pouring.make_expert(st, **kw)

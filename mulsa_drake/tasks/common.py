@@ -81,6 +81,18 @@ class Outcome:
         return d
 
 
+def tick_range(ticks, name: str) -> tuple[int, int]:
+    """A perturbation length ``ticks`` (a whole number, or (low, high) with 1 <= low <= high)
+    as (low, high); ``name`` is the option the error names."""
+    pair = (ticks, ticks) if isinstance(ticks, (int, np.integer)) else (
+        tuple(ticks) if isinstance(ticks, (tuple, list)) else ())
+    if not (len(pair) == 2 and all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= 1
+                                   for v in pair) and pair[0] <= pair[1]):
+        raise ValueError(f"{name} must be a whole number >= 1 or (low, high) with 1 <= low <= high, "
+                         f"got {ticks!r}")
+    return int(pair[0]), int(pair[1])
+
+
 def connect_policy(station, policy: LeafSystem, add_systems=None):
     """Closed-loop diagram: station + a policy whose input ports are named like
     station outputs and whose ``action`` output drives the station's ``action``

@@ -46,7 +46,7 @@ from mulsa_drake.control.arm import solve_tcp_ik
 from mulsa_drake.control.cartesian import ActionSpace
 from mulsa_drake.modelgen import scene_materials
 from mulsa_drake.paths import model_url
-from mulsa_drake.tasks.common import HeldObjectLoad, Outcome
+from mulsa_drake.tasks.common import HeldObjectLoad, Outcome, tick_range
 
 # TCP orientation during the task: pointing down, fingers closing along W's y.
 R_WT_DOWN = RotationMatrix(np.diag([1.0, -1.0, -1.0]))
@@ -268,6 +268,8 @@ ALIGN_NOISE = 0.004  # m: the expert's alignment-target variation on the printed
 # (below geometry.FLAT_SHELF_EDGE, so a flat shelf always carries an off-axis crescent)
 REAL_ALIGN_NOISE = 0.0008  # m: in the real-object box
 ALIGN_TOLERANCE = 0.001  # m per axis: the expert's alignment dead band
+RESPONSE_NOISE_TICKS = 3  # ticks a perturbed response goes the wrong way (or (low, high))
+
 
 
 class ScriptedPackingPolicy(LeafSystem):
@@ -303,13 +305,16 @@ class ScriptedPackingPolicy(LeafSystem):
     replaced by a random one during alignment and insertion. The wide alignment
     variation puts the contact at many places in the camera's view, so a policy must
     take the response from touch and sound rather than from where the object is seen.
-    With probability ``response_noise_prob`` per contact the first
-    ``response_noise_ticks`` ticks of the response go a wrong lateral way (one of the
-    four directions, not the response's), then the response goes on: the recovery a
-    policy needs when it starts the wrong way. As in DART (Laskey et al., CoRL 2017), the
-    perturbed action is executed (``action``) and the expert's own is the label
-    (``expert_action``, what the recorder stores), so a policy learns to correct, not to
-    copy the perturbation or its own motion.
+    With probability ``response_noise_prob`` per contact the first ticks of the response
+    go a wrong lateral way (one of the four directions, not the response's), then the
+    response goes on: the recovery a policy needs when it starts the wrong way.
+    ``response_noise_ticks`` is how many: a whole number (default 3), or (low, high) drawn
+    uniformly per perturbation. Longer wrong starts (3-15 ticks, session 15) taught the
+    vision-only policy a search (try a way, switch when the peg does not drop, seen in the
+    camera), which no person knowing the base demonstrates: it passed 15 of 16 trials.
+    As in DART (Laskey et al., CoRL 2017), the perturbed action is executed (``action``)
+    and the expert's own is the label (``expert_action``, what the recorder stores), so a
+    policy learns to correct, not to copy the perturbation or its own motion.
 
     Inputs ``panda.tcp_pose_measured``, ``object.force_W`` (and
     ``plant.contact_results`` for ``by_contact``); outputs ``action`` (3, executed) and
@@ -320,7 +325,8 @@ class ScriptedPackingPolicy(LeafSystem):
     def __init__(self, scene: PackingScene, *, response: str | None = None, react: bool = True,
                  rate_hz: float = 10.0, step: float = 5e-4, contact_threshold: float = 2.0,
                  shift: float | None = None, align_noise: float | None = None, noise_prob: float = 0.05,
-                 response_noise_prob: float = 0.3, response_noise_ticks: int = 3,
+                 response_noise_prob: float = 0.3,
+                 response_noise_ticks: int | tuple[int, int] = RESPONSE_NOISE_TICKS,
                  align_tolerance: float = ALIGN_TOLERANCE,
                  approach_clearance: float = 0.008, slide_load: tuple[float, float] = (1.0, 5.0),
                  release_ticks: int = 3, max_slide: float = 0.040, scene_graph=None, plant=None):
@@ -352,10 +358,8 @@ class ScriptedPackingPolicy(LeafSystem):
         self._noise_prob = noise_prob
         if not 0.0 <= response_noise_prob <= 1.0:
             raise ValueError(f"response_noise_prob must be in [0, 1], got {response_noise_prob}")
-        if response_noise_ticks < 1:
-            raise ValueError(f"response_noise_ticks must be >= 1, got {response_noise_ticks}")
         self._response_noise_prob = float(response_noise_prob)
-        self._response_noise_ticks = int(response_noise_ticks)
+        self._response_noise_ticks = tick_range(response_noise_ticks, "response_noise_ticks")
         self._approach_clearance = approach_clearance
         self._base_code = base_code(scene.base_name)
         self._p_target = pocket_centre_W(scene)
@@ -437,7 +441,8 @@ class ScriptedPackingPolicy(LeafSystem):
             if contact:
                 if (self.response != "by_contact" and self._response_noise_prob > 0
                         and rng.random() < self._response_noise_prob):
-                    mem["wrong_left"] = self._response_noise_ticks
+                    lo, hi = self._response_noise_ticks
+                    mem["wrong_left"] = lo if lo == hi else int(rng.integers(lo, hi + 1))
                     mem["wrong_dir"] = _WRONG_WAYS[int(rng.integers(len(_WRONG_WAYS)))]
                 kind, direction = self._contact_response(context, mem)
                 if kind == "push":

@@ -42,7 +42,7 @@ from mulsa_drake.control.cartesian import ActionSpace
 from mulsa_drake.modelgen import cup_inertia, pouring_materials
 from mulsa_drake.paths import model_url
 from mulsa_drake.tasks.beads import GRAVITY, BeadFlow, ElectronicScale, OutflowModel, fill_height
-from mulsa_drake.tasks.common import HeldObjectLoad, Outcome
+from mulsa_drake.tasks.common import HeldObjectLoad, Outcome, tick_range
 
 R_WT_DOWN = RotationMatrix(np.diag([1.0, -1.0, -1.0]))
 BEAD_PORTS = ("held_g", "in_flight_g", "landed_g", "spilled_g", "outflow_g_per_s",
@@ -429,6 +429,7 @@ def aim_action(err: float, step_x: float) -> float:
 
 
 PREDICT_WITHIN = 15.0  # g: the expert starts predicting its stop when this close to the target
+TILT_NOISE_TICKS = (20, 50)  # ticks a perturbed pour tilts back before the flow (low, high): 1.4-3.4 deg
 
 
 class ScriptedPouringPolicy(LeafSystem):
@@ -451,14 +452,31 @@ class ScriptedPouringPolicy(LeafSystem):
 
     Human-like variations (seeded): vision noise, a reaction lag of 2-3 ticks, the
     target flow rate scaled by U(0.8, 1.2), a stop bias of N(0, ``stop_bias_std``) g.
+
+    DART-style perturbation (seeded, as the packing expert's): with probability
+    ``tilt_noise_prob`` per episode, once the cup has tilted a random fraction
+    (U(0.1, 0.9)) of the way from its start to where the beads would flow, it tilts
+    *back* for ``tilt_noise_ticks`` ticks (a whole number, or (low, high) drawn
+    uniformly) while the label stays the expert's own tilt. A learned policy that
+    starts its return before any bead has flowed (at 60 g the beads flow 16 deg later
+    than at 100 g) has then seen the way back: silence and an unchanged weight in the
+    gel mean tilt on. The executed action is ``action``, the label ``expert_action``
+    (what the recorder stores).
+
     Inputs ``plant.body_poses`` (the fixed cup's visible position; the held cup's pose,
-    as a person sees it), ``scale.mass_g`` (privileged); output ``action`` (2).
+    as a person sees it), ``scale.mass_g`` (privileged); outputs ``action`` (2, executed)
+    and ``expert_action`` (2, the label).
     """
 
     def __init__(self, station, *, rate_hz: float = 10.0, vision_noise: float = 0.001,
                  align_tolerance: float = 0.004, stop_bias_std: float = 0.2, return_margin_deg: float = 1.5,
-                 target_mass: float | None = None, initial_mass: float | None = None):
+                 target_mass: float | None = None, initial_mass: float | None = None,
+                 tilt_noise_prob: float = 0.5, tilt_noise_ticks: int | tuple[int, int] = TILT_NOISE_TICKS):
         super().__init__()
+        if not 0.0 <= tilt_noise_prob <= 1.0:
+            raise ValueError(f"tilt_noise_prob must be in [0, 1], got {tilt_noise_prob}")
+        self._tilt_noise_prob = float(tilt_noise_prob)
+        self._tilt_noise_ticks = tick_range(tilt_noise_ticks, "tilt_noise_ticks")
         p = station.scenario.pouring
         self.params = p
         self._space = station.action_space
@@ -476,22 +494,32 @@ class ScriptedPouringPolicy(LeafSystem):
         self.DeclareVectorInputPort("scale.mass_g", 1)
         self._mem = self.DeclareAbstractState(AbstractValue.Make(self._initial_memory(0)))
         self._action = self.DeclareDiscreteState(2)
+        self._label = self.DeclareDiscreteState(2)
         self.DeclarePeriodicUnrestrictedUpdateEvent(1.0 / rate_hz, 0.0, self._update)
         self.DeclareStateOutputPort("action", self._action)
+        self.DeclareStateOutputPort("expert_action", self._label)
 
     def _initial_memory(self, seed: int) -> dict:
         rng = np.random.default_rng([seed, 22, mass_code(self._m0)])
-        return {
+        mem = {
             "phase": ALIGN, "readings": (), "pending": None, "phi": 0,
             "seen_dx": float(rng.normal(0.0, self._vision_noise)),
             "lag": int(rng.integers(2, 4)), "rate_scale": float(rng.uniform(0.8, 1.2)),
-            "bias": float(rng.normal(0.0, self._bias_std)), "rng": rng.bit_generator.state,
+            "bias": float(rng.normal(0.0, self._bias_std)),
             "prediction": 0.0,
         }
+        # The tilt-back perturbation (drawn after the variations above, which stay as they were).
+        lo, hi = self._tilt_noise_ticks
+        perturb = rng.random() < self._tilt_noise_prob
+        mem.update(back_at=float(rng.uniform(0.1, 0.9)) if perturb else None,
+                   back_ticks=int(rng.integers(lo, hi + 1)), back_left=0, tilt0=None)
+        mem["rng"] = rng.bit_generator.state
+        return mem
 
     def reset(self, context, seed: int) -> None:
         context.get_mutable_abstract_state(int(self._mem)).set_value(self._initial_memory(seed))
         context.get_mutable_discrete_state(self._action).SetFromVector(np.zeros(2))
+        context.get_mutable_discrete_state(self._label).SetFromVector(np.zeros(2))
 
     # ---------------------------------------------------------------- estimates
     def _left_cup(self, readings) -> tuple[float, float]:
@@ -567,9 +595,19 @@ class ScriptedPouringPolicy(LeafSystem):
                 phase = HOLD
         if phase == HOLD:
             a_phi = 0
+        executed_phi = a_phi
+        if mem["tilt0"] is None:
+            mem["tilt0"] = tilt
+        if mem["back_left"] > 0:
+            executed_phi, mem["back_left"] = -1, mem["back_left"] - 1
+        elif mem["back_at"] is not None and phase == ALIGN and a_phi == 1:
+            flow = self._model.threshold_tilt(self._m0 * 1e-3)
+            if tilt >= mem["tilt0"] + mem["back_at"] * (flow - mem["tilt0"]):
+                executed_phi, mem["back_left"], mem["back_at"] = -1, mem["back_ticks"] - 1, None
         mem["phase"] = phase
         state.get_mutable_abstract_state(int(self._mem)).set_value(mem)
-        state.get_mutable_discrete_state(self._action).SetFromVector([a_x, float(a_phi)])
+        state.get_mutable_discrete_state(self._action).SetFromVector([a_x, float(executed_phi)])
+        state.get_mutable_discrete_state(self._label).SetFromVector([a_x, float(a_phi)])
 
 
 def make_expert(station, **kw) -> ScriptedPouringPolicy:
