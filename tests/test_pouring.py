@@ -421,14 +421,15 @@ def test_marker_shear_decreases_as_the_held_cup_empties(expert_runs):
 def test_pouring_on_without_stopping_pours_far_too_much_into_the_cup():
     """What vision alone can do (it sees the cups, not the level): keep the stream over
     the (shifted) fixed cup and tilt on, never knowing when to stop (the expert aiming at
-    the whole initial mass). The cup tilts about its lip, so nearly everything that
-    leaves it lands in the fixed cup: far more than 40 g from both initial masses."""
+    the whole initial mass, without the demonstrations' tilt-back). The cup tilts about its
+    lip, so nearly everything that leaves it lands in the fixed cup: far more than 40 g from
+    both initial masses."""
     poured = {}
     for m0 in (60.0, 100.0):
         sc = _scenario(m0)
         sc.gelsight.enabled = sc.microphone.enabled = False
         st = build_station(sc)
-        out = EpisodeLoop(st, pouring.make_expert(st, target_mass=m0),
+        out = EpisodeLoop(st, pouring.make_expert(st, target_mass=m0, tilt_noise_prob=0.0),
                           pouring.PouringTask(sc)).run(EXPERT_SEEDS[0])
         assert out.info["fixed_cup_shift"] != 0.0 and out.info["spilled_g"] < 0.5, out.info
         poured[m0] = out.info["poured_g"]
