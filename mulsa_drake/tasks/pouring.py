@@ -490,6 +490,7 @@ class ScriptedPouringPolicy(LeafSystem):
         self._target = p.target_mass_g if target_mass is None else target_mass
         self._m0 = p.initial_mass_g if initial_mass is None else initial_mass
         self._model = OutflowModel(p.beads)
+        self._flow_tilt = self._model.threshold_tilt(self._m0 * 1e-3)  # rad: where the full cup's beads flow
         self.DeclareAbstractInputPort("plant.body_poses", AbstractValue.Make([RigidTransform()]))
         self.DeclareVectorInputPort("scale.mass_g", 1)
         self._mem = self.DeclareAbstractState(AbstractValue.Make(self._initial_memory(0)))
@@ -512,7 +513,7 @@ class ScriptedPouringPolicy(LeafSystem):
         lo, hi = self._tilt_noise_ticks
         perturb = rng.random() < self._tilt_noise_prob
         mem.update(back_at=float(rng.uniform(0.1, 0.9)) if perturb else None,
-                   back_ticks=int(rng.integers(lo, hi + 1)), back_left=0, tilt0=None)
+                   back_from=None, back_ticks=int(rng.integers(lo, hi + 1)), back_left=0)
         mem["rng"] = rng.bit_generator.state
         return mem
 
@@ -596,14 +597,12 @@ class ScriptedPouringPolicy(LeafSystem):
         if phase == HOLD:
             a_phi = 0
         executed_phi = a_phi
-        if mem["tilt0"] is None:
-            mem["tilt0"] = tilt
+        if mem["back_at"] is not None and len(mem["readings"]) == 1:  # the first tick: the start tilt
+            mem["back_from"] = tilt + mem["back_at"] * (self._flow_tilt - tilt)
         if mem["back_left"] > 0:
             executed_phi, mem["back_left"] = -1, mem["back_left"] - 1
-        elif mem["back_at"] is not None and phase == ALIGN and a_phi == 1:
-            flow = self._model.threshold_tilt(self._m0 * 1e-3)
-            if tilt >= mem["tilt0"] + mem["back_at"] * (flow - mem["tilt0"]):
-                executed_phi, mem["back_left"], mem["back_at"] = -1, mem["back_ticks"] - 1, None
+        elif mem["back_from"] is not None and phase == ALIGN and a_phi == 1 and tilt >= mem["back_from"]:
+            executed_phi, mem["back_left"], mem["back_from"] = -1, mem["back_ticks"] - 1, None
         mem["phase"] = phase
         state.get_mutable_abstract_state(int(self._mem)).set_value(mem)
         state.get_mutable_discrete_state(self._action).SetFromVector([a_x, float(executed_phi)])
