@@ -10,6 +10,7 @@ naming the bad value and the allowed ones, and exit with status 2.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -229,6 +230,9 @@ def _add_reproduce_parser(sub) -> None:
     rp.add_argument("--methods", nargs="+", default=None, choices=list(METHODS), metavar="METHOD",
                     help="only these methods (default: all of the paper's): " + ", ".join(METHODS))
     rp.add_argument("--workers", type=_positive_int, default=None, help="worker processes (default: cores)")
+    rp.add_argument("--train-seeds", type=_positive_int, default=None, metavar="K",
+                    help="training runs per method (seeds 0..K-1, each evaluated on the same trials; the "
+                         "tables pool them and list each seed's number; default: the preset's)")
     rp.add_argument("--scenario", type=Path, default=None, help="base scenario YAML (see diagrams/)")
     rp.add_argument("--overwrite", action="store_true", help="accept a results folder made with another preset")
     rp.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -473,11 +477,14 @@ def cmd_evaluate(args) -> int:
 def cmd_reproduce(args) -> int:
     from mulsa_drake.config import ConfigError, load_scenario
     from mulsa_drake.data.store import DatasetError
-    from mulsa_drake.reproduce import reproduce
+    from mulsa_drake.reproduce import reproduce, resolve_preset
 
     try:
         base = load_scenario(args.scenario) if args.scenario else None
-        report = reproduce(args.task, args.preset or "paper", args.out, methods=args.methods, workers=args.workers,
+        preset = resolve_preset(args.preset or "paper")
+        if args.train_seeds is not None:
+            preset = dataclasses.replace(preset, train_seeds=args.train_seeds)
+        report = reproduce(args.task, preset, args.out, methods=args.methods, workers=args.workers,
                            base=base, progress=not args.no_progress, overwrite=args.overwrite,
                            log=lambda m: print(m, file=sys.stderr, flush=True))
     except (ConfigError, DatasetError, ValueError) as e:

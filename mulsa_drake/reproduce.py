@@ -18,10 +18,13 @@ evaluation -> one report with our tables next to the paper's (``mulsa reproduce`
   modality over a MulSA trial).
 
 Presets (:data:`PRESETS`): ``quick`` (this 2-core CPU machine, well under an hour: small
-conv encoders on 64 x 48 frames, few epochs, 20 pouring demonstrations, 5 trials per
-packing base and 4 per initial mass, no Table 2), ``cpu``
-(a few hours here: 10 trials, Table 2, more epochs) and ``paper`` (the paper's model and
-training on a GPU, 10 trials). The report says which preset made it.
+conv encoders on 64 x 48 frames, few epochs, 20 pouring demonstrations, 4 trials per
+packing base and 3 per initial mass, no Table 2), ``cpu``
+(about 4 h here: the quick models, 3 training seeds per method, 10 trials, Table 2) and
+``paper`` (the paper's model and training on a GPU, 10 trials). The report says which
+preset made it. ``train_seeds`` > 1 trains each method that many times (seeds 0, 1, ...),
+evaluates every run on the same trials and pools them in the tables, beside each seed's own
+number.
 
 Interrupted runs resume: the datasets resume episode by episode, training from its
 ``last`` checkpoint, and evaluations that finished are kept (``eval/.../trials.json``).
@@ -114,6 +117,11 @@ class ReproducePreset:
     camera_wh: tuple[int, int] | None = None
     # s, the plant's discrete time step in demonstrations and trials (None: the scenario's).
     plant_time_step: float | None = None
+    # Training runs per method, seeds train.seed + 0, 1, ...: each is evaluated on the same
+    # trial seeds and the tables pool their trials, so that a method's numbers are not one
+    # training run's draw (session 14: one retraining moved a method by up to 0.31). Runs of
+    # seed index k >= 1 live in runs/<task>/<method>_seed<k> (eval/ likewise).
+    train_seeds: int = 1
     videos: int = 1  # sensor videos of the first trials of MulSA (V+A+T)
     replays: int = 1  # Meshcat HTML replays of the first trials of MulSA (V+A+T)
     # Smoke-test knobs (the tests' toy budget): cut demonstrations short and keep them even
@@ -136,6 +144,9 @@ class ReproducePreset:
                 PlantParams(time_step=self.plant_time_step).validate()
             except ConfigError as e:
                 raise ReproduceError(f"preset plant_time_step: {e}") from None
+        if not (isinstance(self.train_seeds, int) and not isinstance(self.train_seeds, bool)
+                and 1 <= self.train_seeds <= 100):
+            raise ReproduceError(f"train_seeds must be a whole number in [1, 100], got {self.train_seeds!r}")
         j = self.pouring_placement_jitter
         if not (isinstance(j, (int, float)) and 0.0 <= j <= PLACEMENT_JITTER_MAX):
             raise ReproduceError(f"pouring_placement_jitter must be in [0, {PLACEMENT_JITTER_MAX:g}] m, got {j!r}")
@@ -144,6 +155,8 @@ class ReproducePreset:
         return dataclasses.asdict(self)
 
 
+_QUICK_TRAIN = dict(encoder="small_cnn", epochs=8, lr=1e-3, early_stopping_patience=None, val_fraction=0.1,
+                           num_threads=2, coord_conv=True)
 PRESETS: dict[str, ReproducePreset] = {
     "quick": ReproducePreset(
         name="quick",
@@ -162,9 +175,7 @@ PRESETS: dict[str, ReproducePreset] = {
         # With 5 pouring demonstrations per initial mass the small policies stopped 6-8 g short
         # at 60 g or never poured (V+A+T 17.9 g error at 60 g); with 10 per mass, 2.8 g.
         pouring_demos=20,
-        train=dict(encoder="small_cnn", epochs=8, lr=1e-3, early_stopping_patience=None, val_fraction=0.1,
-                   num_threads=2, coord_conv=True),
-        packing_time_limit=30.0, videos=1, replays=1,
+        train=dict(_QUICK_TRAIN), packing_time_limit=30.0, videos=1, replays=1,
         # The policies see 64 x 48 frames: rendered at 160 x 120 (2.5 px per frame pixel) the
         # camera costs 11 ms a frame instead of 18 (in an episode, software GL), ~9 % of a trial.
         camera_wh=(160, 120),
@@ -186,13 +197,20 @@ PRESETS: dict[str, ReproducePreset] = {
         pouring_placement_jitter=0.015),
     "cpu": ReproducePreset(
         name="cpu",
-        description=("a fuller CPU run (a few hours on 2 cores): small conv encoders on the paper's "
-                     "140 x 105 -> 128 x 96 frames, D = 128, MLP (512, 512), 20 epochs, 10 trials "
-                     "per condition, Table 2"),
-        train_quick=False,
-        train=dict(encoder="small_cnn", feature_dim=128, mlp_hidden=(512, 512), lstm_hidden=128,
-                   epochs=20, lr=5e-4, early_stopping_patience=6, val_fraction=0.1, coord_conv=True),
-        videos=2, replays=2),
+        description=("the quick study with solid statistics (about 4 h on 2 cores): the quick preset's "
+                     "models, frames and protocols, 3 training runs per method (seeds 0-2, their trials "
+                     "pooled), 10 closed-loop trials per packing base and per initial mass and per run, "
+                     "the fixed cup re-placed within +-20 mm between pouring demonstrations, Table 2"),
+        # One training run per method decides the quick preset's ranking more than the
+        # modalities do (session 14: up to 0.31 between two runs of one method); three runs
+        # of quick packing, pooled, moved the methods by 0.03-0.19 (std over seeds, run 26,
+        # session 16). Larger frames and encoders (128 x 96, D = 128, 20 epochs) did not
+        # help (session 9), so the cpu preset spends its hours on seeds and trials.
+        # Time from run 24-26's stages: packing ~2.1 h (3 x 480 s training, 7.5 x 760 s
+        # evaluation), pouring ~1.7 h, Table 2 ~0.2 h.
+        real_objects=True, packing_trials_per_base=10, pouring_trials_per_mass=10, train_quick=True,
+        pouring_demos=20, train=dict(_QUICK_TRAIN), packing_time_limit=30.0, videos=2, replays=2,
+        camera_wh=(160, 120), packing_alignment="scripted", pouring_placement_jitter=0.02, train_seeds=3),
     "paper": ReproducePreset(
         name="paper",
         description=("the paper's configuration (for a GPU): one ResNet-18 per modality, 140 x 105 -> "
@@ -206,10 +224,12 @@ PRESETS: dict[str, ReproducePreset] = {
 class MethodResult:
     task: str  # packing | pouring | real_objects
     method: str
-    trials: list = field(default_factory=list)  # TrialResult dicts
-    train: dict = field(default_factory=dict)  # best epoch, accuracy, epochs, wall s
+    trials: list = field(default_factory=list)  # TrialResult dicts (+ "train_seed", pooled over seeds)
+    train: dict = field(default_factory=dict)  # best epoch, accuracy, epochs, wall s (the first seed's)
     eval_dir: str = ""
     wall_time: float = 0.0
+    # one entry per training seed: {"train_seed", "train", "eval_dir", "wall_time"}
+    seeds: list = field(default_factory=list)
 
 
 @dataclass
@@ -248,6 +268,15 @@ def methods_for(task: str, methods: list[str] | None) -> list[str]:
     if bad:
         raise ReproduceError(f"unknown method {bad[0]!r}; allowed: {', '.join(METHODS)}")
     return [m for m in rows if m in methods]
+
+
+def _seed_label(preset: ReproducePreset, k: int) -> str:
+    return f" (training seed {int(preset.train.get('seed', 0)) + k})" if preset.train_seeds > 1 else ""
+
+
+def seed_key(method: str, k: int) -> str:
+    """The folder name of ``method``'s training run of seed index ``k`` (0: the method's name)."""
+    return method if k == 0 else f"{method}_seed{k}"
 
 
 def _stored_preset_check(out: Path, preset: ReproducePreset, overwrite: bool) -> None:
@@ -315,12 +344,13 @@ def collect_stage(task: str, out: Path, preset: ReproducePreset, base: Scenario 
     return path
 
 
-def _train_config(method: str, task: str, preset: ReproducePreset, progress: bool):
+def _train_config(method: str, task: str, preset: ReproducePreset, progress: bool, k: int = 0):
     from mulsa_drake.learning.train import make_train_config
 
     kind, mods = METHODS[method]
     kw = dict(preset.train)
     kw.setdefault("progress", progress)
+    kw["seed"] = int(kw.get("seed", 0)) + k
     return make_train_config(kind, mods, quick=preset.train_quick, task="pouring" if task == "pouring" else "packing",
                              **kw)
 
@@ -338,17 +368,20 @@ def _finished(run: Path, epochs: int) -> dict | None:
 
 
 def train_stage(task: str, method: str, data: Path, out: Path, preset: ReproducePreset, progress, log,
-                episodes_cache: dict) -> dict:
+                episodes_cache: dict, k: int = 0) -> dict:
+    """Trains ``method``'s run of seed index ``k`` (``runs/<task>/<seed_key>``), or reads back
+    the one that finished earlier."""
     from mulsa_drake.data.training import load_training_episodes
     from mulsa_drake.learning.train import train
 
-    cfg = _train_config(method, task, preset, progress)
-    run = out / "runs" / task / method
+    cfg = _train_config(method, task, preset, progress, k)
+    run = out / "runs" / task / seed_key(method, k)
+    name = LABELS[method] + _seed_label(preset, k)
     done = _finished(run, cfg.epochs)
     if done is not None:
-        log(f"[{task}] {LABELS[method]}: trained earlier (best epoch {done.get('best_epoch')})")
+        log(f"[{task}] {name}: trained earlier (best epoch {done.get('best_epoch')})")
         return {"best_epoch": done.get("best_epoch"), "best_metric": done.get("best_metric"),
-                "epochs": done.get("epoch"), "wall_s": None, "run": str(run)}
+                "epochs": done.get("epoch"), "wall_s": None, "run": str(run), "train_seed": cfg.seed}
     key = (str(data), cfg.window.camera_resize_wh, cfg.window.tactile_resize_wh)
     if key not in episodes_cache:
         episodes_cache.clear()  # one dataset in memory at a time
@@ -358,18 +391,18 @@ def train_stage(task: str, method: str, data: Path, out: Path, preset: Reproduce
     t0 = time.perf_counter()
     res = train(cfg, episodes_cache[key], run, resume=True)
     wall = time.perf_counter() - t0
-    log(f"[{task}] {LABELS[method]}: trained {res.epochs_run} epochs in {wall:.0f} s, best "
+    log(f"[{task}] {name}: trained {res.epochs_run} epochs in {wall:.0f} s, best "
         f"{'validation' if cfg.val_fraction else 'train'} accuracy {res.best_metric:.3f} (epoch {res.best_epoch})")
     return {"best_epoch": res.best_epoch, "best_metric": res.best_metric, "epochs": res.epochs_run,
-            "wall_s": round(wall, 1), "run": str(run)}
+            "wall_s": round(wall, 1), "run": str(run), "train_seed": cfg.seed}
 
 
 _WORKER_EPISODES: dict = {}
 
 
-def _train_worker(task: str, method: str, data: str, out: str, preset: ReproducePreset) -> dict:
+def _train_worker(task: str, method: str, data: str, out: str, preset: ReproducePreset, k: int) -> dict:
     one_thread = dataclasses.replace(preset, train={**preset.train, "num_threads": 1})
-    return train_stage(task, method, Path(data), Path(out), one_thread, False, lambda m: None, _WORKER_EPISODES)
+    return train_stage(task, method, Path(data), Path(out), one_thread, False, lambda m: None, _WORKER_EPISODES, k)
 
 
 def longest_first(methods: list[str]) -> list[str]:
@@ -380,78 +413,98 @@ def longest_first(methods: list[str]) -> list[str]:
 
 
 def train_all(task: str, methods: list[str], data: Path, out: Path, preset: ReproducePreset, workers, progress,
-              log) -> dict:
-    """Trains every method; with ``workers`` > 1 several at once in spawned processes of one
-    torch thread each (small models use a core better that way than with more threads),
-    longest first (:func:`longest_first`)."""
+              log) -> dict[str, list[dict]]:
+    """Trains every method, ``preset.train_seeds`` runs each (method -> one dict per seed);
+    with ``workers`` > 1 several at once in spawned processes of one torch thread each (small
+    models use a core better that way than with more threads), longest first
+    (:func:`longest_first`)."""
     import os
 
-    workers = min(workers or os.cpu_count() or 1, len(methods))
+    jobs = [(m, k) for m in longest_first(methods) for k in range(preset.train_seeds)]
+    workers = min(workers or os.cpu_count() or 1, len(jobs))
     if workers <= 1:
         cache: dict = {}
-        return {m: train_stage(task, m, data, out, preset, progress, log, cache) for m in methods}
+        done = {j: train_stage(task, j[0], data, out, preset, progress, log, cache, j[1]) for j in jobs}
+        return {m: [done[(m, k)] for k in range(preset.train_seeds)] for m in methods}
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
     from tqdm import tqdm
 
     done = {}
-    bar = tqdm(total=len(methods), desc=f"training ({task})", unit="run", disable=not progress, dynamic_ncols=True)
+    bar = tqdm(total=len(jobs), desc=f"training ({task})", unit="run", disable=not progress, dynamic_ncols=True)
     from mulsa_drake.parallel import init_worker
 
     with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
                              initializer=init_worker) as pool:
-        futs = {pool.submit(_train_worker, task, m, str(data), str(out), preset): m for m in longest_first(methods)}
+        futs = {pool.submit(_train_worker, task, m, str(data), str(out), preset, k): (m, k) for m, k in jobs}
         for f in as_completed(futs):
-            m = futs[f]
-            done[m] = f.result()
-            r = done[m]
-            log(f"[{task}] {LABELS[m]}: " + ("trained earlier" if r["wall_s"] is None else
+            m, k = futs[f]
+            done[(m, k)] = r = f.result()
+            log(f"[{task}] {LABELS[m]}{_seed_label(preset, k)}: " + ("trained earlier" if r["wall_s"] is None else
                 f"trained {r['epochs']} epochs in {r['wall_s']:.0f} s") +
                 f", best accuracy {r['best_metric']:.3f} (epoch {r['best_epoch']})")
             bar.update(1)
     bar.close()
-    return {m: done[m] for m in methods}
+    return {m: [done[(m, k)] for k in range(preset.train_seeds)] for m in methods}
 
 
 def evaluate_all(task: str, methods: list[str], out: Path, preset: ReproducePreset, base: Scenario | None,
-                 workers, progress, log) -> dict[str, MethodResult]:
-    """Evaluates every method's checkpoint (those evaluated earlier are read back), all in one
-    pool of workers (:func:`mulsa_drake.evaluation.evaluate_plans`)."""
+                 workers, progress, log, trained: dict[str, list[dict]] | None = None) -> dict[str, MethodResult]:
+    """Evaluates every training run's best checkpoint (``preset.train_seeds`` per method, each
+    on the same trial seeds; those evaluated earlier are read back), all in one pool of
+    workers (:func:`mulsa_drake.evaluation.evaluate_plans`). A method's result pools its
+    seeds' trials, each marked with its ``train_seed``; ``trained`` (from :func:`train_all`)
+    fills in the training side."""
     from mulsa_drake.evaluation import evaluate_plans, plan_evaluation
 
     conds = _conditions(task)
     n = preset.pouring_trials_per_mass if task == "pouring" else preset.packing_trials_per_base
-    out_of = {m: out / "eval" / task / m for m in methods}
-    results: dict[str, MethodResult] = {}
+    jobs = [(m, k) for m in methods for k in range(preset.train_seeds)]
+    out_of = {j: out / "eval" / task / seed_key(*j) for j in jobs}
+    train_of = {(m, k): (trained or {}).get(m, [{}] * preset.train_seeds)[k] for m, k in jobs}
+    per_seed: dict[tuple[str, int], tuple[list, str, float]] = {}  # trials, eval dir, wall s
     plans = {}
-    for m in methods:
-        done = out_of[m] / "trials.json"
+    for j in jobs:
+        m, k = j
+        name = LABELS[m] + _seed_label(preset, k)
+        done = out_of[j] / "trials.json"
         if done.is_file():
             stored = json.loads(done.read_text())
             trials = stored.get("trials", [])
             if len(trials) == n * len(conds) and {t["condition"] for t in trials} == set(conds):
-                log(f"[{task}] {LABELS[m]}: evaluated earlier")
-                results[m] = MethodResult(task, m, trials, eval_dir=str(out_of[m]),
-                                          wall_time=stored.get("wall_time", 0.0))
+                log(f"[{task}] {name}: evaluated earlier")
+                per_seed[j] = (trials, str(out_of[j]), stored.get("wall_time", 0.0))
                 continue
-        media = m == "mulsa_vat"
+        media = m == "mulsa_vat" and k == 0
         align = {"packing": preset.packing_alignment, "pouring": preset.pouring_alignment}.get(task, "auto")
-        plans[m] = plan_evaluation(out / "runs" / task / m, _eval_scenario(task, base, preset), conds, n, out_of[m],
-                                   videos=preset.videos if media else 0, replays=preset.replays if media else 0,
-                                   alignment=align)
-    by_out = {str(p.out): m for m, p in plans.items()}
+        plans[j] = plan_evaluation(out / "runs" / task / seed_key(m, k), _eval_scenario(task, base, preset), conds, n,
+                                   out_of[j], videos=preset.videos if media else 0,
+                                   replays=preset.replays if media else 0, alignment=align)
+    by_out = {str(p.out): j for j, p in plans.items()}
 
     def reported(rep):
-        m = by_out[rep.out]
-        log(f"[{task}] {LABELS[m]}: {sum(r.success for r in rep.trials)}/{len(rep.trials)} successful trials "
+        j = by_out[rep.out]
+        name = LABELS[j[0]] + _seed_label(preset, j[1])
+        log(f"[{task}] {name}: {sum(r.success for r in rep.trials)}/{len(rep.trials)} successful trials "
             f"(done {rep.wall_time:.0f} s after the previous method)")
-        results[m] = MethodResult(task, m, [dataclasses.asdict(r) for r in rep.trials], eval_dir=rep.out,
-                                  wall_time=rep.wall_time)
+        per_seed[j] = ([dataclasses.asdict(r) for r in rep.trials], rep.out, rep.wall_time)
 
     evaluate_plans(list(plans.values()), workers=workers, progress=progress, on_report=reported,
                    desc=f"trials ({task})")
-    return {m: results[m] for m in methods}
+    results = {}
+    for m in methods:
+        seeds = []
+        for k in range(preset.train_seeds):
+            trials, eval_dir, wall = per_seed[(m, k)]
+            tr = train_of[(m, k)]
+            seed = tr.get("train_seed", int(preset.train.get("seed", 0)) + k)
+            seeds.append({"train_seed": seed, "train": tr, "eval_dir": eval_dir, "wall_time": wall,
+                          "trials": [{**t, "train_seed": seed} for t in trials]})
+        results[m] = MethodResult(task, m, [t for s in seeds for t in s.pop("trials")], train=seeds[0]["train"],
+                                  eval_dir=seeds[0]["eval_dir"], wall_time=sum(s["wall_time"] for s in seeds),
+                                  seeds=seeds)
+    return results
 
 
 # ------------------------------------------------------------------ the study
@@ -487,11 +540,8 @@ def reproduce(task: str | list[str] = "all", preset: str | ReproducePreset = "qu
         trained = train_all(grp, rows, data, outp, pr, workers, progress, log)
         report.stage_times[f"{grp}.train"] = round(time.perf_counter() - t0, 1)
         t0 = time.perf_counter()
-        evaluated = evaluate_all(grp, rows, outp, pr, base, workers, progress, log)
-        for m in rows:
-            res = evaluated[m]
-            res.train = trained[m]
-            report.results.append(res)
+        evaluated = evaluate_all(grp, rows, outp, pr, base, workers, progress, log, trained)
+        report.results += [evaluated[m] for m in rows]
         report.stage_times[f"{grp}.evaluate"] = round(time.perf_counter() - t0, 1)
     report.wall_time = time.perf_counter() - t_all
     report.findings = check_findings(report.results)
@@ -527,6 +577,34 @@ def pouring_spilled(res: MethodResult, condition=None) -> np.ndarray:
     """Grams that missed the fixed cup per trial (trials recorded before it was kept: none)."""
     return np.array([t["metric"]["spilled_g"] for t in res.trials
                      if "spilled_g" in t.get("metric", {}) and (condition is None or t["condition"] == condition)])
+
+
+def by_train_seed(res: MethodResult) -> dict[int, MethodResult]:
+    """``res`` split by training seed (trials without a ``train_seed``: seed 0), in seed order."""
+    out: dict[int, list] = {}
+    for t in res.trials:
+        out.setdefault(int(t.get("train_seed", 0)), []).append(t)
+    return {k: MethodResult(res.task, res.method, v) for k, v in sorted(out.items())}
+
+
+def _seed_table(results: list[MethodResult], task: str) -> list[str]:
+    """Each training seed's own number (packing: average success; pouring: mean error, g)
+    and their mean +- std over seeds, for results pooled over several training seeds."""
+    by = _by(results, task)
+    split = {m: by_train_seed(by[m]) for m in TABLE_METHODS[task] if m in by}
+    seeds = sorted({k for v in split.values() for k in v})
+    if len(seeds) < 2:
+        return []
+    what = "average success rate" if task == "packing" else "mean |poured - 40 g|, g"
+    lines = [f"Per training seed ({task}, {what}): the spread is what one training run's draw can move a method by", "",
+             "| method | " + " | ".join(f"seed {k}" for k in seeds) + " | mean +- std over seeds |",
+             "|---" * (len(seeds) + 2) + "|"]
+    for m, per in split.items():
+        vals = [success_rate(per[k]) if task == "packing" else float(np.mean(pouring_errors(per[k])))
+                if k in per else float("nan") for k in seeds]
+        lines.append(f"| {LABELS[m]} | " + " | ".join(f"{v:.2f}" for v in vals)
+                     + f" | {np.nanmean(vals):.2f} +- {np.nanstd(vals):.2f} |")
+    return lines + [""]
 
 
 def check_findings(results: list[MethodResult]) -> list[tuple[str, bool | None, str]]:
@@ -601,6 +679,11 @@ def _paper_err(v) -> str:
     return f"{mean:.2f}" + ("" if std is None else f" +- {std:.2f}")
 
 
+def _pooled(by: dict[str, MethodResult]) -> str:
+    ns = sorted({len(r.seeds) for r in by.values() if r.seeds})
+    return f", trials pooled over {'/'.join(map(str, ns))} training seeds" if ns and ns[-1] > 1 else ""
+
+
 def format_tables(results: list[MethodResult]) -> str:
     lines = []
     pk = _by(results, "packing")
@@ -608,7 +691,7 @@ def format_tables(results: list[MethodResult]) -> str:
         bases = list(g.PRINTED_BASES)
         n = {len([t for t in r.trials if t["condition"] == bases[0]]) for r in pk.values()}
         lines += [f"### Table 1: packing success rate, ours [95 % Wilson interval] (paper); "
-                  f"{'/'.join(map(str, sorted(n)))} trials per base", "",
+                  f"{'/'.join(map(str, sorted(n)))} trials per base{_pooled(pk)}", "",
                   "| method | " + " | ".join(bases) + " | average |", "|---" * (len(bases) + 2) + "|"]
         for m in TABLE_METHODS["packing"]:
             if m not in pk:
@@ -618,6 +701,7 @@ def format_tables(results: list[MethodResult]) -> str:
             cells.append(f"{_rate(pk[m], bases)} ({np.mean(paper):.2f})")
             lines.append(f"| {LABELS[m]} | " + " | ".join(cells) + " |")
         lines.append("")
+        lines += _seed_table(results, "packing")
     ro = _by(results, "real_objects")
     if ro:
         lines += ["### Table 2: real-object packing success rate, ours [95 % Wilson interval] (paper)", "",
@@ -628,7 +712,7 @@ def format_tables(results: list[MethodResult]) -> str:
         lines.append("")
     po = _by(results, "pouring")
     if po:
-        lines += ["### Table 3: pouring mean |poured - 40 g| in g, ours mean +- std (paper)", "",
+        lines += [f"### Table 3: pouring mean |poured - 40 g| in g, ours mean +- std (paper){_pooled(po)}", "",
                   "| method | 60 g | 100 g | average |", "|---|---|---|---|"]
         for m in TABLE_METHODS["pouring"]:
             if m not in po:
@@ -650,6 +734,7 @@ def format_tables(results: list[MethodResult]) -> str:
                 lines.append(f"| {LABELS[m]} | " + " | ".join(f"{a.mean():+.2f}" if len(a) else "-" for a in sg)
                              + " | " + " | ".join(f"{a.mean():.2f}" if len(a) else "-" for a in sp) + " |")
             lines.append("")
+        lines += _seed_table(results, "pouring")
     return "\n".join(lines)
 
 
@@ -714,6 +799,9 @@ def write_report(out: Path, preset: ReproducePreset, report: ReproduceReport) ->
              f"with the fixed cup shifted)"
              + (f"; between pouring demonstrations the fixed cup is re-placed within "
                 f"+-{1e3 * preset.pouring_placement_jitter:g} mm" if preset.pouring_placement_jitter else "")
+             + (f"; every method trained {preset.train_seeds} times (seeds "
+                f"{', '.join(str(int(preset.train.get('seed', 0)) + k) for k in range(preset.train_seeds))}), each run "
+                "evaluated on the same trials, the tables pooling them" if preset.train_seeds > 1 else "")
              + f". drake {version('drake')}, torch {version('torch')}.", "",
              "Packing trials: every method first aligns with the scripted visual alignment (the "
              "paper's A+T protocol), then its learned policy takes over for the contact and the "
@@ -745,10 +833,12 @@ def write_report(out: Path, preset: ReproducePreset, report: ReproduceReport) ->
               "| task | method | train: best acc (epoch) | train s | eval s | eval folder |",
               "|---|---|---|---|---|---|"]
     for r in report.results:
-        acc = r.train.get("best_metric")
-        lines.append(f"| {r.task} | {LABELS[r.method]} | "
-                     f"{'-' if acc is None else f'{acc:.3f}'} ({r.train.get('best_epoch')}) | "
-                     f"{r.train.get('wall_s') or '-'} | {r.wall_time:.0f} | {Path(r.eval_dir).relative_to(out)} |")
+        for s in r.seeds or [{"train": r.train, "eval_dir": r.eval_dir, "wall_time": r.wall_time}]:
+            tr, seed = s["train"], (f", seed {s['train_seed']}" if len(r.seeds) > 1 else "")
+            acc = tr.get("best_metric")
+            lines.append(f"| {r.task} | {LABELS[r.method]}{seed} | "
+                         f"{'-' if acc is None else f'{acc:.3f}'} ({tr.get('best_epoch')}) | "
+                         f"{tr.get('wall_s') or '-'} | {s['wall_time']:.0f} | {Path(s['eval_dir']).relative_to(out)} |")
     lines += ["", "Stage wall times (s): " + ", ".join(f"{k} {v:.0f}" for k, v in report.stage_times.items())
               + f"; total {report.wall_time / 60:.1f} min (this invocation; stages resumed from an earlier "
               "run take ~0 s).", ""]

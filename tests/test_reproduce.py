@@ -100,6 +100,50 @@ def test_rerun_resumes_and_a_new_preset_is_refused(toy_run):
         reproduce("packing", other, out, methods=["mulsa_v"], base=small_scenario(), progress=False)
 
 
+def test_several_training_seeds_are_pooled_and_each_kept(toy_run, tmp_path):
+    """train_seeds = 2: the first seed's run and trials are the ones made before (resumed, not
+    redone), the second is a new run (its own seed, other weights) on the same trial seeds, and
+    the tables pool both and list each."""
+    import shutil
+
+    from mulsa_drake.learning.checkpoint import read_meta
+
+    src, rep, _ = toy_run
+    out = tmp_path / "results"
+    shutil.copytree(src, out)
+    two = dataclasses.replace(TOY, train_seeds=2)
+    logs = []
+    again = reproduce("packing", two, out, methods=["mulsa_v"], workers=2, base=small_scenario(), progress=False,
+                      overwrite=True, log=logs.append)
+    (res,) = again.results
+    assert any(m.startswith("[packing] MulSA (V) (training seed 0): trained earlier") for m in logs), logs
+    assert "[packing] MulSA (V) (training seed 0): evaluated earlier" in logs
+    assert any(m.startswith("[packing] MulSA (V) (training seed 1): trained 1 epochs") for m in logs), logs
+    run0, run1 = out / "runs" / "packing" / "mulsa_v", out / "runs" / "packing" / "mulsa_v_seed1"
+    assert read_meta(run0 / "best")["train_config"]["seed"] == 0
+    assert read_meta(run1 / "best")["train_config"]["seed"] == 1
+    assert (run0 / "best.safetensors").read_bytes() != (run1 / "best.safetensors").read_bytes()
+    first = next(r for r in rep.results if (r.task, r.method) == ("packing", "mulsa_v"))
+    assert [t["train_seed"] for t in res.trials] == [0] * 4 + [1] * 4
+    assert res.trials[:4] == first.trials  # read back, not re-run
+    assert [(t["condition"], t["seed"]) for t in res.trials[4:]] == [(t["condition"], t["seed"]) for t in first.trials]
+    assert [s["train_seed"] for s in res.seeds] == [0, 1]
+    assert res.seeds[1]["eval_dir"] == str(out / "eval" / "packing" / "mulsa_v_seed1")
+    assert json.loads((out / "eval" / "packing" / "mulsa_v_seed1" / "trials.json").read_text())["trials"]
+    text = (out / "report.md").read_text()
+    assert "2 trials per base, trials pooled over 2 training seeds" in text
+    assert "Per training seed (packing, average success rate)" in text
+    assert "every method trained 2 times (seeds 0, 1), each run evaluated on the same trials" in text
+    assert "| MulSA (V), seed 1 |" in text and "eval/packing/mulsa_v_seed1" in text
+    with pytest.raises(ReproduceError, match=r"train_seeds must be a whole number in \[1, 100\], got 0"):
+        dataclasses.replace(TOY, train_seeds=0)
+    from mulsa_drake.cli import build_parser
+
+    assert build_parser().parse_args(["reproduce", "--quick", "--train-seeds", "3"]).train_seeds == 3
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["reproduce", "--quick", "--train-seeds", "0"])
+
+
 def _trials(cond_success: dict, n=10):
     return [{"condition": c, "seed": i, "success": i < round(p * n), "metric": {}}
             for c, p in cond_success.items() for i in range(n)]
