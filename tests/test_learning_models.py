@@ -320,3 +320,24 @@ def test_sample_weights_give_the_weighted_mean_cross_entropy(per_dim):
     idx = torch.tensor([0, 0, 0, 1, 2, 3])
     rep, _ = policy_loss(PolicyOutput(logits[idx]), labels[idx], actions[idx], class_weights=cw)
     torch.testing.assert_close(w, rep)
+
+
+def test_modality_dropout_zeroes_whole_modalities_in_training_only():
+    cfg = tiny_model_config("mulsa", "vat", modality_dropout=0.4)
+    model = build_model(cfg, load_pretrained=False)
+    b, n, d = 200, cfg.n_obs, cfg.feature_dim
+    g = torch.Generator().manual_seed(0)
+    xs = [torch.rand(b, n, d, generator=g) + 0.5 for _ in cfg.modalities]  # nowhere zero
+    model.train()
+    torch.manual_seed(1)
+    ys = model.drop_modalities(xs)
+    kept = torch.stack([(y == x).flatten(1).all(1) for x, y in zip(xs, ys, strict=True)], 1)
+    zeroed = torch.stack([(y == 0).flatten(1).all(1) for y in ys], 1)
+    assert bool((kept ^ zeroed).all())  # a modality is kept whole or zeroed whole
+    assert bool(kept.any(1).all())  # every sample keeps at least one modality
+    # P(dropped) = 0.4, less the samples whose last modality is restored (0.4^3 / 3 each)
+    assert 0.4 - 0.06 < zeroed.float().mean().item() < 0.4 + 0.02
+    model.eval()
+    assert all(y is x for x, y in zip(xs, model.drop_modalities(xs), strict=True))
+    with pytest.raises(ValueError, match=r"modality_dropout must be in \[0, 1\), got 1.0"):
+        tiny_model_config("mulsa", "vat", modality_dropout=1.0)

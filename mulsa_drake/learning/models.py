@@ -75,6 +75,11 @@ class ModelConfig:
         num_heads: attention heads (mulsa).
         mlp_hidden: hidden sizes of the action MLP.
         dropout: dropout in the MLP (and attention weights).
+        modality_dropout: in training only, the probability that a sample's features of one
+            modality (all its N observations) are zeroed before the fusion, drawn per sample
+            and modality; a sample keeps at least one modality. It stops a fused policy from
+            fitting its decisions to the modality that identifies an episode most easily
+            (session 16: the camera) while another carries the cue. 0: off.
         token_mode: "per_frame" (paper, M*N tokens) or "per_modality" (authors' code, M tokens).
         attention_average_heads: return attention averaged over heads (B, T, T) instead of
             per head (B, heads, T, T).
@@ -98,6 +103,7 @@ class ModelConfig:
     num_heads: int = 8
     mlp_hidden: tuple[int, ...] = (1024, 1024)
     dropout: float = 0.0
+    modality_dropout: float = 0.0
     token_mode: str = "per_frame"
     attention_average_heads: bool = False
     head: str = "joint"
@@ -125,6 +131,8 @@ class ModelConfig:
             raise ValueError(f"unknown encoder {self.encoder!r}; expected one of {ENCODERS}")
         if self.vision_weights and self.encoder != "resnet18":
             raise ValueError("vision_weights are ResNet-18 weights; they need encoder='resnet18'")
+        if not (isinstance(self.modality_dropout, (int, float)) and 0.0 <= self.modality_dropout < 1.0):
+            raise ValueError(f"modality_dropout must be in [0, 1), got {self.modality_dropout!r}")
         for name in ("n_obs", "feature_dim", "num_heads", "lstm_hidden"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -532,10 +540,24 @@ class PolicyNet(nn.Module):
                 feats[m] = self.encode(m, x.flatten(0, 1)).view(b, n, -1)
         return feats
 
+    def drop_modalities(self, xs: list[torch.Tensor]) -> list[torch.Tensor]:
+        """``xs`` (per modality, (B, N, D)) with each sample's modality zeroed with probability
+        ``config.modality_dropout`` (training only; at least one modality kept per sample)."""
+        p = self.config.modality_dropout
+        if not (self.training and p > 0 and len(xs) > 1):
+            return xs
+        b, dev = xs[0].shape[0], xs[0].device
+        keep = torch.rand(b, len(xs), device=dev) >= p
+        none = ~keep.any(1)
+        if none.any():  # all dropped: keep one modality, drawn uniformly
+            pick = torch.randint(len(xs), (int(none.sum()),), device=dev)
+            keep[none.nonzero()[:, 0], pick] = True
+        return [x * keep[:, i].view(b, 1, 1).to(x.dtype) for i, x in enumerate(xs)]
+
     def fuse(self, feats: Mapping[str, torch.Tensor]) -> PolicyOutput:
         """Fusion + heads from per-modality features (B, N, D)."""
         c = self.config
-        xs = [feats[m] for m in c.modalities]
+        xs = self.drop_modalities([feats[m] for m in c.modalities])
         b = xs[0].shape[0]
         attn = None
         if c.method == "mulsa":

@@ -168,6 +168,8 @@ _QUICK_TRAIN = dict(epochs=8, lr=3e-4, early_stopping_patience=4)
 
 _FIELD_DEFAULTS = {f.name: f.default for f in dataclasses.fields(TrainConfig)
                    if f.default is not dataclasses.MISSING}
+_NESTED_DEFAULTS = {name: {f.name: f.default for f in dataclasses.fields(cls) if f.default is not dataclasses.MISSING}
+                    for name, cls in (("model", ModelConfig), ("window", WindowConfig))}
 
 
 def make_train_config(method: str = "mulsa", modalities: str = "vat", *, quick: bool = False,
@@ -387,6 +389,8 @@ def _train(config: TrainConfig, data, out: Path, resume: bool, overwrite: bool,
         for k, v in tcfg_dict.items():
             # A field added after the checkpoint was written has its default there.
             have = stored[k] if k in stored else json_round_trip(_FIELD_DEFAULTS.get(k))
+            if k in _NESTED_DEFAULTS and isinstance(have, dict):  # nested fields added later, likewise
+                have = {**json_round_trip(_NESTED_DEFAULTS[k]), **have}
             if k not in _RESUME_MUTABLE and have != json_round_trip(v):
                 raise ValueError(f"cannot resume: training config field {k!r} is "
                                  f"{json_round_trip(v)!r} but the checkpoint has {have!r}")
