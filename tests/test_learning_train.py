@@ -2,6 +2,7 @@
 
 import csv
 import dataclasses
+import json
 import math
 
 import pytest
@@ -54,6 +55,11 @@ def test_resume_equals_straight_run(tmp_path, episodes):
     assert killed_meta["optimizer"] is not None  # an unfinished run keeps the AdamW moments
     with pytest.raises(ValueError, match="resume=True"):
         train(cfg, episodes, tmp_path / "killed")
+    # A checkpoint written before a model field existed (modality_dropout) resumes with its default.
+    meta_path = tmp_path / "killed" / "last.json"
+    meta = json.loads(meta_path.read_text())
+    del meta["train_config"]["model"]["modality_dropout"]
+    meta_path.write_text(json.dumps(meta))
     resumed = train(cfg, episodes, tmp_path / "killed", resume=True)
     assert _metrics(resumed.history) == _metrics(straight.history)
     for (k, a), (_, b) in zip(straight.model.state_dict().items(),
