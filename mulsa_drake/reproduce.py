@@ -156,7 +156,7 @@ class ReproducePreset:
 
 
 _QUICK_TRAIN = dict(encoder="small_cnn", epochs=8, lr=1e-3, early_stopping_patience=None, val_fraction=0.1,
-                           num_threads=2, coord_conv=True)
+                    num_threads=2, coord_conv=True)  # the quick and cpu presets' training
 PRESETS: dict[str, ReproducePreset] = {
     "quick": ReproducePreset(
         name="quick",
@@ -270,8 +270,13 @@ def methods_for(task: str, methods: list[str] | None) -> list[str]:
     return [m for m in rows if m in methods]
 
 
+def train_seed(preset: ReproducePreset, k: int) -> int:
+    """The training seed of a method's run of seed index ``k``: ``preset.train``'s seed + k."""
+    return int(preset.train.get("seed", 0)) + k
+
+
 def _seed_label(preset: ReproducePreset, k: int) -> str:
-    return f" (training seed {int(preset.train.get('seed', 0)) + k})" if preset.train_seeds > 1 else ""
+    return f" (training seed {train_seed(preset, k)})" if preset.train_seeds > 1 else ""
 
 
 def seed_key(method: str, k: int) -> str:
@@ -350,7 +355,7 @@ def _train_config(method: str, task: str, preset: ReproducePreset, progress: boo
     kind, mods = METHODS[method]
     kw = dict(preset.train)
     kw.setdefault("progress", progress)
-    kw["seed"] = int(kw.get("seed", 0)) + k
+    kw["seed"] = train_seed(preset, k)
     return make_train_config(kind, mods, quick=preset.train_quick, task="pouring" if task == "pouring" else "packing",
                              **kw)
 
@@ -498,7 +503,7 @@ def evaluate_all(task: str, methods: list[str], out: Path, preset: ReproducePres
         for k in range(preset.train_seeds):
             trials, eval_dir, wall = per_seed[(m, k)]
             tr = train_of[(m, k)]
-            seed = tr.get("train_seed", int(preset.train.get("seed", 0)) + k)
+            seed = train_seed(preset, k)
             seeds.append({"train_seed": seed, "train": tr, "eval_dir": eval_dir, "wall_time": wall,
                           "trials": [{**t, "train_seed": seed} for t in trials]})
         results[m] = MethodResult(task, m, [t for s in seeds for t in s.pop("trials")], train=seeds[0]["train"],
@@ -800,7 +805,7 @@ def write_report(out: Path, preset: ReproducePreset, report: ReproduceReport) ->
              + (f"; between pouring demonstrations the fixed cup is re-placed within "
                 f"+-{1e3 * preset.pouring_placement_jitter:g} mm" if preset.pouring_placement_jitter else "")
              + (f"; every method trained {preset.train_seeds} times (seeds "
-                f"{', '.join(str(int(preset.train.get('seed', 0)) + k) for k in range(preset.train_seeds))}), each run "
+                f"{', '.join(str(train_seed(preset, k)) for k in range(preset.train_seeds))}), each run "
                 "evaluated on the same trials, the tables pooling them" if preset.train_seeds > 1 else "")
              + f". drake {version('drake')}, torch {version('torch')}.", "",
              "Packing trials: every method first aligns with the scripted visual alignment (the "
