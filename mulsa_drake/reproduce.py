@@ -197,8 +197,9 @@ PRESETS: dict[str, ReproducePreset] = {
         pouring_placement_jitter=0.015),
     "cpu": ReproducePreset(
         name="cpu",
-        description=("the quick study with solid statistics (about 4 h on 2 cores): the quick preset's "
-                     "models, frames and protocols, 3 training runs per method (seeds 0-2, their trials "
+        description=("the quick study with solid statistics (about 4.5 h on 2 cores): the quick preset's "
+                     "models, frames and protocols, 20 demonstrations per packing base (the paper has 10), "
+                     "3 training runs per method (seeds 0-2, their trials "
                      "pooled), 10 closed-loop trials per packing base and per initial mass and per run, "
                      "the fixed cup re-placed within +-20 mm between pouring demonstrations, Table 2"),
         # One training run per method decides the quick preset's ranking more than the
@@ -206,8 +207,13 @@ PRESETS: dict[str, ReproducePreset] = {
         # of quick packing, pooled, moved the methods by 0.03-0.19 (std over seeds, run 26,
         # session 16). Larger frames and encoders (128 x 96, D = 128, 20 epochs) did not
         # help (session 9), so the cpu preset spends its hours on seeds and trials.
-        # Time from run 24-26's stages: packing ~2.1 h (3 x 480 s training, 7.5 x 760 s
-        # evaluation), pouring ~1.7 h, Table 2 ~0.2 h.
+        # With 10 demonstrations per base the decision at the flat bumps (one tick of ~180 per
+        # demonstration) is fitted to the episode, not to the touch cue: V+A+T passed back flat
+        # 0 of 12 times over three runs (run 26). With 20 per base (run 28, three runs each)
+        # V+A+T passed it 11 of 12 times and averaged 0.85 (0.65), V+A 0.85 (0.77).
+        # Time from runs 24-28's stages: packing ~2.6 h (790 s demonstrations, 3 x ~900 s
+        # training, 7.5 x 760 s evaluation), pouring ~1.7 h, Table 2 ~0.2 h.
+        packing_demos_per_base=20,
         real_objects=True, packing_trials_per_base=10, pouring_trials_per_mass=10, train_quick=True,
         pouring_demos=20, train=dict(_QUICK_TRAIN), packing_time_limit=30.0, videos=2, replays=2,
         camera_wh=(160, 120), packing_alignment="scripted", pouring_placement_jitter=0.02, train_seeds=3),
