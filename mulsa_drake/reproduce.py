@@ -20,9 +20,9 @@ evaluation -> one report with our tables next to the paper's (``mulsa reproduce`
 Presets (:data:`PRESETS`): ``quick`` (this 2-core CPU machine, well under an hour: small
 conv encoders on 64 x 48 frames, few epochs, 20 pouring demonstrations, 4 trials per
 packing base and 3 per initial mass, no Table 2), ``cpu``
-(about 4 h here: the quick models, 3 training seeds per method, 10 trials, Table 2) and
-``paper`` (the paper's model and training on a GPU, 10 trials). The report says which
-preset made it. ``train_seeds`` > 1 trains each method that many times (seeds 0, 1, ...),
+(about 4.5 h here: the quick models, 20 packing demonstrations per base, 3 training seeds
+per method, 10 trials, Table 2) and ``paper`` (the paper's model and training on a GPU, 10
+trials). The report says which preset made it. ``train_seeds`` > 1 trains each method that many times (seeds 0, 1, ...),
 evaluates every run on the same trials and pools them in the tables, beside each seed's own
 number.
 
