@@ -22,9 +22,9 @@ conv encoders on 64 x 48 frames, few epochs, 20 pouring demonstrations, 4 trials
 packing base and 3 per initial mass, no Table 2), ``cpu``
 (about 4.5 h here: the quick models, 20 packing demonstrations per base, 3 training seeds
 per method, 10 trials, Table 2) and ``paper`` (the paper's model and training on a GPU, 10
-trials). The report says which preset made it. ``train_seeds`` > 1 trains each method that many times (seeds 0, 1, ...),
-evaluates every run on the same trials and pools them in the tables, beside each seed's own
-number.
+trials). The report says which preset made it. ``train_seeds`` > 1 trains each method that
+many times (seeds 0, 1, ...), evaluates every run on the same trials and pools them in the
+tables, beside each seed's own number.
 
 Interrupted runs resume: the datasets resume episode by episode, training from its
 ``last`` checkpoint, and evaluations that finished are kept (``eval/.../trials.json``).
@@ -211,7 +211,7 @@ PRESETS: dict[str, ReproducePreset] = {
         # demonstration) is fitted to the episode, not to the touch cue: V+A+T passed back flat
         # 0 of 12 times over three runs (run 26). With 20 per base (run 28, three runs each)
         # V+A+T passed it 11 of 12 times and averaged 0.85 (0.65), V+A 0.85 (0.77).
-        # Time from runs 24-28's stages: packing ~2.6 h (790 s demonstrations, 3 x ~900 s
+        # Time from runs 24-29's stages: packing ~2.6 h (790 s demonstrations, 3 x ~900 s
         # training, 7.5 x 760 s evaluation), pouring ~1.7 h, Table 2 ~0.2 h.
         packing_demos_per_base=20,
         real_objects=True, packing_trials_per_base=10, pouring_trials_per_mass=10, train_quick=True,

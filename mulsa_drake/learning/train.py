@@ -166,10 +166,13 @@ _QUICK_MODEL = dict(feature_dim=64, mlp_hidden=(256, 256), lstm_hidden=64)
 _QUICK_TRAIN = dict(epochs=8, lr=3e-4, early_stopping_patience=4)
 
 
-_FIELD_DEFAULTS = {f.name: f.default for f in dataclasses.fields(TrainConfig)
-                   if f.default is not dataclasses.MISSING}
-_NESTED_DEFAULTS = {name: {f.name: f.default for f in dataclasses.fields(cls) if f.default is not dataclasses.MISSING}
-                    for name, cls in (("model", ModelConfig), ("window", WindowConfig))}
+def _field_defaults(cls) -> dict:
+    """{field name: default} of a config dataclass's fields that have a plain default."""
+    return {f.name: f.default for f in dataclasses.fields(cls) if f.default is not dataclasses.MISSING}
+
+
+_FIELD_DEFAULTS = _field_defaults(TrainConfig)
+_NESTED_DEFAULTS = {"model": _field_defaults(ModelConfig), "window": _field_defaults(WindowConfig)}
 
 
 def make_train_config(method: str = "mulsa", modalities: str = "vat", *, quick: bool = False,
