@@ -500,7 +500,10 @@ COMMANDS = {"run": cmd_run, "collect": cmd_collect, "dataset": cmd_dataset, "tra
 def main(argv: list[str] | None = None) -> int:
     import logging
 
+    from mulsa_drake.parallel import no_numpy_huge_pages
+
     logging.getLogger("drake").setLevel(logging.WARNING)
+    no_numpy_huge_pages()
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

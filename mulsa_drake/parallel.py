@@ -6,6 +6,9 @@ thread per core in every process, and two 2-thread processes on two cores run sl
 together than one alone. Measured here (2 cores), a packing trial of MulSA (V+A): real-time
 factor 1.64 alone; two at once, 0.75 each with the default pools and 1.55-1.58 each with
 one thread per process.
+
+They also keep numpy from asking the kernel for transparent huge pages
+(:func:`no_numpy_huge_pages`).
 """
 
 from __future__ import annotations
@@ -16,12 +19,33 @@ import os
 _THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
+def no_numpy_huge_pages() -> None:
+    """Stops numpy from madvising transparent huge pages for its large (>= 4 MiB) arrays,
+    in this process and in the processes it starts later (``NUMPY_MADVISE_HUGEPAGE=0``).
+
+    Where the kernel compacts memory for madvised huge pages on first touch (THP
+    ``defrag=madvise``, as on this project's VMs), a fresh 83 MB array, one side's
+    tactile images of a 23 s demonstration, took 0.70 s to fill instead of 0.04 s
+    with 4 KiB pages. A pouring demonstration took 38-41 s instead of 46-49 s, and a
+    packing demonstration 18.4-18.9 s instead of 19.7-22.0 s. The data do not change.
+    """
+    os.environ["NUMPY_MADVISE_HUGEPAGE"] = "0"
+    import numpy  # noqa: PLC0415
+
+    core = getattr(numpy, "_core", None) or numpy.core  # numpy 2 | 1.26
+    setter = getattr(core.multiarray, "_set_madvise_hugepage", None)  # the switch behind the variable
+    if setter is not None:
+        setter(False)
+
+
 def init_worker() -> None:
     """Initializer of a spawned worker process: one thread in every native thread pool
     (the pools loaded already through threadpoolctl, those loaded later through the
-    environment) and in torch; Drake's log at WARNING."""
+    environment) and in torch; no huge pages for numpy (:func:`no_numpy_huge_pages`);
+    Drake's log at WARNING."""
     for var in _THREAD_VARS:
         os.environ[var] = "1"
+    no_numpy_huge_pages()
     import numpy  # noqa: F401, PLC0415 - load its OpenBLAS before limiting the pools
     import torch  # noqa: PLC0415
     from threadpoolctl import threadpool_limits  # noqa: PLC0415
