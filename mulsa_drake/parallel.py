@@ -26,8 +26,9 @@ def no_numpy_huge_pages() -> None:
     Where the kernel compacts memory for madvised huge pages on first touch (THP
     ``defrag=madvise``, as on this project's VMs), a fresh 83 MB array, one side's
     tactile images of a 23 s demonstration, took 0.70 s to fill instead of 0.04 s
-    with 4 KiB pages. A pouring demonstration took 38-41 s instead of 46-49 s, and a
-    packing demonstration 18.4-18.9 s instead of 19.7-22.0 s. The data do not change.
+    with 4 KiB pages. Whole demonstrations gain less: two pouring demonstrations in each of
+    two processes at once took 0.967 times as long, over two alternating rounds
+    (benchmarks/bench_huge_pages.py). The data do not change.
     """
     os.environ["NUMPY_MADVISE_HUGEPAGE"] = "0"
     import numpy  # noqa: PLC0415

@@ -18,8 +18,8 @@ evaluation -> one report with our tables next to the paper's (``mulsa reproduce`
   modality over a MulSA trial).
 
 Presets (:data:`PRESETS`): ``quick`` (this 2-core CPU machine, well under an hour: small
-conv encoders on 64 x 48 frames, few epochs, 20 pouring demonstrations, 4 trials per
-packing base and 3 per initial mass, no Table 2), ``cpu``
+conv encoders on 64 x 48 frames, few epochs, 20 pouring demonstrations, 3 trials per
+packing base and 2 per initial mass, no Table 2), ``cpu``
 (about 4.5 h here: the quick models, 20 packing demonstrations per base, 3 training seeds
 per method, 10 trials, Table 2) and ``paper`` (the paper's model and training on a GPU, 10
 trials). The report says which preset made it. ``train_seeds`` > 1 trains each method that
@@ -164,14 +164,18 @@ PRESETS: dict[str, ReproducePreset] = {
                      "ResNet-18, the camera rendered at 160 x 120 and resized to 64 x 48 frames (no crop "
                      "jitter), tactile 70 x 52 cropped to "
                      "64 x 48, D = 64, MLP (256, 256), 8 epochs, 20 pouring demonstrations (10 per "
-                     "initial mass; the paper has 5), 4 closed-loop trials per packing base and 3 per "
+                     "initial mass; the paper has 5), 3 closed-loop trials per packing base and 2 per "
                      "initial mass, packing trials aligned by the scripted visual alignment, the fixed "
                      "cup re-placed within +-15 mm between pouring demonstrations, no Table 2"),
-        # 4 trials per base (16 per method) and 3 per initial mass (6) fit the 45 min budget (5
-        # and 4 took 1483 s of run 18's 50.6 min); on run 18's own trials the first 4 and 3
-        # seeds kept the same findings. A base's 95 % Wilson interval at 3 of 4 is [0.30, 0.95]:
-        # the findings compare averages over bases or pairs of bases.
-        real_objects=False, packing_trials_per_base=4, pouring_trials_per_mass=3, train_quick=True,
+        # 3 trials per base (12 per method) and 2 per initial mass (4): with 4 and 3 the study
+        # took 44.5 and 45.3 min (runs 24 and 30), no margin for a machine 10 % slower (session
+        # 18). A trial's seed fixes it, so these are the first 3 and 2 of those runs' trials:
+        # on run 30's own trials they give the same findings, every packing average within
+        # 0.08, and pouring errors within 0.6 g but for V (27.3 -> 39.3 g) and V+A+T (7.3 ->
+        # 10.5 g). Within a method and base the trials mostly agree (run 30: 25 of 28 bases
+        # all-or-nothing); a base's 95 % Wilson interval at 3 of 3 is [0.44, 1.00]: the
+        # findings compare averages over bases or pairs of bases.
+        real_objects=False, packing_trials_per_base=3, pouring_trials_per_mass=2, train_quick=True,
         # With 5 pouring demonstrations per initial mass the small policies stopped 6-8 g short
         # at 60 g or never poured (V+A+T 17.9 g error at 60 g); with 10 per mass, 2.8 g.
         pouring_demos=20,
