@@ -26,9 +26,9 @@ def no_numpy_huge_pages() -> None:
     Where the kernel compacts memory for madvised huge pages on first touch (THP
     ``defrag=madvise``, as on this project's VMs), a fresh 83 MB array, one side's
     tactile images of a 23 s demonstration, took 0.70 s to fill instead of 0.04 s
-    with 4 KiB pages. Whole demonstrations gain less: two pouring demonstrations in each of
-    two processes at once took 0.967 times as long, over two alternating rounds
-    (benchmarks/bench_huge_pages.py). The data do not change.
+    with 4 KiB pages. Whole demonstrations gain less: in two processes at once, over two
+    alternating rounds (benchmarks/bench_huge_pages.py), packing demonstrations took 0.922
+    times as long and pouring ones 0.967 times. The data do not change.
     """
     os.environ["NUMPY_MADVISE_HUGEPAGE"] = "0"
     import numpy  # noqa: PLC0415
