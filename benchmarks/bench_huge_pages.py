@@ -24,25 +24,17 @@ from pathlib import Path
 
 
 def _child(task: str, seeds: list[int], huge: bool, out: str) -> None:
-    from mulsa_drake.parallel import init_worker
+    from mulsa_drake.parallel import init_worker, no_numpy_huge_pages
 
     init_worker()
-    if huge:
-        import numpy as np
-
-        np._core.multiarray._set_madvise_hugepage(True)
-    from mulsa_drake import geometry as g
+    no_numpy_huge_pages(off=not huge)
     from mulsa_drake.config import dump_scenario
     from mulsa_drake.data.collect import _run_one, scenario_for
     from mulsa_drake.data.store import Dataset
-    from mulsa_drake.reproduce import PRESETS, _scenario
+    from mulsa_drake.reproduce import PRESETS, _conditions, demo_scenario
 
-    pr = PRESETS["quick"]
-    sc = _scenario(task, None, pr)
-    if sc.task == "pouring":
-        sc.pouring.placement_jitter = pr.pouring_placement_jitter
-    sc = sc.validate()
-    conds = list(g.PRINTED_BASES) if task == "packing" else ["mass_60", "mass_100"]
+    sc = demo_scenario(task, None, PRESETS["quick"])
+    conds = _conditions(task)
     Dataset.create_or_open(out, sc.task, {"created_by": "bench_huge_pages"})
     times = []
     for i, seed in enumerate(seeds):
@@ -56,11 +48,10 @@ def _child(task: str, seeds: list[int], huge: bool, out: str) -> None:
 def _arm(task: str, demos: int, workers: int, huge: bool, root: Path, tag: str) -> tuple[float, float, float]:
     """(wall s of the arm, summed demo wall s, summed sim s)."""
     per = [list(range(w, demos, workers)) for w in range(workers)]
-    env = {**os.environ, "NUMPY_MADVISE_HUGEPAGE": "1" if huge else "0"}
     t0 = time.perf_counter()
     procs = [subprocess.Popen([sys.executable, __file__, "--child", task, ",".join(map(str, s)),
                                "1" if huge else "0", str(root / f"{tag}_w{w}")],
-                              stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=env, text=True)
+                              stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
              for w, s in enumerate(per) if s]
     outs = [p.communicate()[0] for p in procs]
     wall = time.perf_counter() - t0

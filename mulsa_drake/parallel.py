@@ -19,9 +19,10 @@ import os
 _THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
-def no_numpy_huge_pages() -> None:
+def no_numpy_huge_pages(off: bool = True) -> None:
     """Stops numpy from madvising transparent huge pages for its large (>= 4 MiB) arrays,
-    in this process and in the processes it starts later (``NUMPY_MADVISE_HUGEPAGE=0``).
+    in this process and in the processes it starts later (``NUMPY_MADVISE_HUGEPAGE=0``);
+    ``off=False`` restores numpy's default (for benchmarks).
 
     Where the kernel compacts memory for madvised huge pages on first touch (THP
     ``defrag=madvise``, as on this project's VMs), a fresh 83 MB array, one side's
@@ -30,13 +31,13 @@ def no_numpy_huge_pages() -> None:
     alternating rounds (benchmarks/bench_huge_pages.py), packing demonstrations took 0.922
     times as long and pouring ones 0.967 times. The data do not change.
     """
-    os.environ["NUMPY_MADVISE_HUGEPAGE"] = "0"
+    os.environ["NUMPY_MADVISE_HUGEPAGE"] = "0" if off else "1"
     import numpy  # noqa: PLC0415
 
     core = getattr(numpy, "_core", None) or numpy.core  # numpy 2 | 1.26
     setter = getattr(core.multiarray, "_set_madvise_hugepage", None)  # the switch behind the variable
     if setter is not None:
-        setter(False)
+        setter(not off)
 
 
 def init_worker() -> None:

@@ -338,6 +338,17 @@ def _eval_scenario(task: str, base: Scenario | None, preset: ReproducePreset) ->
     return sc.validate()
 
 
+def demo_scenario(task: str, base: Scenario | None, preset: ReproducePreset) -> Scenario:
+    """The demonstrations' scenario: the preset's time limit (smoke tests only) and, for
+    pouring, its re-placement of the fixed cup between demonstrations."""
+    sc = _scenario(task, base, preset)
+    if preset.demo_time_limit is not None:
+        (sc.pouring if sc.task == "pouring" else sc.packing).time_limit = preset.demo_time_limit
+    if sc.task == "pouring":
+        sc.pouring.placement_jitter = preset.pouring_placement_jitter
+    return sc.validate()
+
+
 # ------------------------------------------------------------------ stages
 def collect_stage(task: str, out: Path, preset: ReproducePreset, base: Scenario | None, workers, progress,
                   log) -> Path:
@@ -347,12 +358,7 @@ def collect_stage(task: str, out: Path, preset: ReproducePreset, base: Scenario 
     n = preset.pouring_demos if task == "pouring" else preset.packing_demos_per_base
     conds = _conditions(task)
     per_cond = n if task != "pouring" else max(1, math.ceil(n / len(conds)))
-    sc = _scenario(task, base, preset)
-    if preset.demo_time_limit is not None:
-        (sc.pouring if sc.task == "pouring" else sc.packing).time_limit = preset.demo_time_limit
-    if sc.task == "pouring":
-        sc.pouring.placement_jitter = preset.pouring_placement_jitter
-    rep = collect(sc.validate(), conds, per_cond, path, workers=workers, progress=progress,
+    rep = collect(demo_scenario(task, base, preset), conds, per_cond, path, workers=workers, progress=progress,
                   keep_failed=preset.keep_failed)
     log(f"[{task}] demonstrations: {sum(rep.successes.values())} in {path} "
         f"({rep.new_episodes} new, expert success {rep.success_rate:.2f}, {rep.wall_time:.0f} s)")
