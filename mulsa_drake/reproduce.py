@@ -166,7 +166,7 @@ PRESETS: dict[str, ReproducePreset] = {
                      "64 x 48, D = 64, MLP (256, 256), 8 epochs, 20 pouring demonstrations (10 per "
                      "initial mass; the paper has 5), 3 closed-loop trials per packing base and 2 per "
                      "initial mass, packing trials aligned by the scripted visual alignment, the fixed "
-                     "cup re-placed within +-15 mm between pouring demonstrations, no Table 2"),
+                     "cup re-placed within +-20 mm between pouring demonstrations, no Table 2"),
         # 3 trials per base (12 per method) and 2 per initial mass (4): with 4 and 3 the study
         # took 44.5 and 45.3 min (runs 24 and 30), no margin for a machine 10 % slower (session
         # 18). A trial's seed fixes it, so these are the first 3 and 2 of those runs' trials:
@@ -197,8 +197,11 @@ PRESETS: dict[str, ReproducePreset] = {
         # With the fixed cup in exactly one place in all 20 demonstrations the small policies
         # learned its absolute position: on a test cup shifted +9.5 mm they stopped where the
         # training cup was and 5-8 g missed it at 60 g (session 12). People re-place the cup
-        # after emptying it; +-15 mm here (+-10 mm failed at the edge of its range, run 16).
-        pouring_placement_jitter=0.015),
+        # after emptying it. +-10 mm failed at the edge of its range (run 16); +-15 mm left the
+        # test shifts near 10 mm thinly covered (run 24: V+A+T 13.5 g missed the cup shifted
+        # +10.1 mm); +-20 mm covers every 5-15 mm shift (run 25, session 16; run 33, session 19:
+        # no bead missed the cup in any trial), and since session 18 the time allows it.
+        pouring_placement_jitter=0.02),
     "cpu": ReproducePreset(
         name="cpu",
         description=("the quick study with solid statistics (about 4.5 h on 2 cores): the quick preset's "

@@ -65,22 +65,28 @@ def test_expert_rejects_bad_settings(packing_scenario_factory):
                          ({"response_noise_prob": 1.5}, r"response_noise_prob must be in \[0, 1\], got 1.5"),
                          ({"response_noise_ticks": 0}, r"response_noise_ticks must be a whole number >= 1 .*got 0"),
                          ({"response_noise_ticks": (5, 2)}, r"1 <= low <= high, got \(5, 2\)"),
-                         ({"response_noise_ticks": 2.5}, "got 2.5")):
+                         ({"response_noise_ticks": 2.5}, "got 2.5"),
+                         ({"wrong_way": "sideways"}, "unknown wrong_way 'sideways'; allowed: confusable, any"),
+                         ({"hesitation_prob": -0.1}, r"hesitation_prob must be in \[0, 1\], got -0.1"),
+                         ({"hesitation_ticks": (0, 4)}, r"hesitation_ticks must be a whole number >= 1")):
         with pytest.raises(ValueError, match=fragment):
             packing.ScriptedPackingPolicy(scene, **kw)
 
 
-def test_dart_perturbed_response_runs_and_the_label_stays_the_experts(packing_scenario_factory):
+@pytest.mark.parametrize("wrong_way, lo, hi", [("confusable", 3, 6), ("any", 10, 15)])
+def test_dart_perturbed_response_runs_and_the_label_stays_the_experts(wrong_way, lo, hi,
+                                                                      packing_scenario_factory):
     """A perturbed response goes a wrong lateral way for ``response_noise_ticks`` ticks
-    (here drawn from 10-15, up to 1.5 s) while the label (``expert_action``, what the
+    (drawn from lo-hi; 10-15 is up to 1.5 s) while the label (``expert_action``, what the
     recorder stores as ``action``) is the expert's slide -x off the back shelf; the expert
-    still inserts, its way back under the same light load."""
+    still inserts, its way back under the same light load. The confusable wrong way is the
+    left shelf's response, -y (after 10-15 ticks of it the peg, 5-7.5 mm further -y, tilts
+    on the way back: seed 100)."""
     from mulsa_drake.data.recorder import EpisodeRecorder
 
-    lo, hi = 10, 15
     loop = _loop(packing_scenario_factory("back_flat"),
                  lambda st: packing.make_expert(st, noise_prob=0.0, response_noise_prob=1.0,
-                                                response_noise_ticks=(lo, hi)))
+                                                response_noise_ticks=(lo, hi), wrong_way=wrong_way))
     rec = EpisodeRecorder(loop)
     outcome = loop.run(SEEDS[0], on_tick=rec.on_tick, observers=rec.observers())
     assert outcome.success, outcome
@@ -93,6 +99,8 @@ def test_dart_perturbed_response_runs_and_the_label_stays_the_experts(packing_sc
     assert (lab[k:k + n, :2] == [-1, 0]).all()  # the label: the back-flat response
     wrong = ex[k, :2]
     assert (ex[k:k + n, :2] == wrong).all() and np.abs(wrong).sum() == 1 and tuple(wrong) != (-1, 0)
+    if wrong_way == "confusable":
+        assert tuple(wrong) == (0, -1)
     # The wrong way keeps the light load (the regulation is the expert's) and the peg upright.
     assert arrays["privileged.force"][k:k + n].max() < 10.0
     assert arrays["privileged.tilt_deg"][k:k + n].max() < 5.0
@@ -100,10 +108,41 @@ def test_dart_perturbed_response_runs_and_the_label_stays_the_experts(packing_sc
     assert lab[k - 1].tolist() == [0, 0, -1]  # the response's first tick: descending until then
     # Without perturbations the label is what ran.
     loop = _loop(packing_scenario_factory("back_flat"),
-                 lambda st: packing.make_expert(st, noise_prob=0.0, response_noise_prob=0.0))
+                 lambda st: packing.make_expert(st, noise_prob=0.0, response_noise_prob=0.0,
+                                                hesitation_prob=0.0))
     rec = EpisodeRecorder(loop)
     loop.run(SEEDS[0], on_tick=rec.on_tick, observers=rec.observers())
     np.testing.assert_array_equal(rec.arrays()["action"], rec.arrays()["action.executed"])
+
+
+def test_a_hesitation_holds_still_on_the_shelf_with_the_response_as_label(packing_scenario_factory):
+    """A hesitation holds the arm still for ``hesitation_ticks`` ticks at the first contact
+    with the left shelf while the label is already the response (slide -y): the peg stays
+    pressed on the shelf (the load the grasp carries stays above 1 N, so touch carries the
+    contact through the pause) without moving laterally, and the expert then inserts."""
+    from mulsa_drake.data.recorder import EpisodeRecorder
+
+    lo, hi = 4, 6
+    loop = _loop(packing_scenario_factory("left_flat"),
+                 lambda st: packing.make_expert(st, noise_prob=0.0, response_noise_prob=0.0,
+                                                hesitation_prob=1.0, hesitation_ticks=(lo, hi)))
+    rec = EpisodeRecorder(loop)
+    outcome = loop.run(SEEDS[1], on_tick=rec.on_tick, observers=rec.observers())
+    assert outcome.success, outcome
+    arrays = rec.arrays()
+    lab, ex = arrays["action"].astype(int), arrays["action.executed"].astype(int)
+    differ = np.flatnonzero((lab != ex).any(1))
+    k, n = differ[0], len(differ)
+    assert lo <= n <= hi and differ.tolist() == list(range(k, k + n))  # one pause, at one contact
+    assert (ex[k:k + n] == 0).all()  # still
+    assert (lab[k:k + n, :2] == [0, -1]).all()  # the label: the left-flat response
+    assert lab[k - 1].tolist() == [0, 0, -1]  # descending until the contact
+    force = arrays["privileged.force"][k:k + n]
+    assert force.min() > 1.0 and force.max() < 10.0  # pressed on the shelf throughout, lightly
+    assert arrays["privileged.tilt_deg"][k:k + n].max() < 5.0
+    p_WT = arrays["observation.state.tcp_pose"][:, :3]  # measured TCP position at each tick
+    assert np.abs(p_WT[k + n, :2] - p_WT[k, :2]).max() < 1e-3  # no lateral move in the pause
+    assert np.abs(p_WT[k + n + 6, 1] - p_WT[k + n, 1]) > 2e-3  # then the slide -y (0.5 mm a tick)
 
 
 def test_each_base_has_its_own_start_poses(packing_scenario_factory):

@@ -264,11 +264,19 @@ _SHIFT = {"avoid_back": (1, 0), "avoid_front": (-1, 0), "avoid_right": (0, -1), 
 
 ALIGN, DESCEND, BACK_OFF, SHIFT, INSERT, SLIDE = range(6)
 _WRONG_WAYS = ((1, 0), (-1, 0), (0, 1), (0, -1))  # lateral directions of a perturbed response
+# The base each printed base is mistaken for: the flat bumps look and sound alike (touch
+# tells them apart), the slanted ones look and at first touch feel alike (sound tells them
+# apart). A "confusable" wrong start (an option) goes the lateral way of the other base's response.
+CONFUSABLE_BASE = {"back_flat": "left_flat", "left_flat": "back_flat",
+                   "hard_slanted": "soft_slanted", "soft_slanted": "hard_slanted"}
+WRONG_WAY_MODES = ("confusable", "any")
 ALIGN_NOISE = 0.004  # m: the expert's alignment-target variation on the printed bases
 # (below geometry.FLAT_SHELF_EDGE, so a flat shelf always carries an off-axis crescent)
 REAL_ALIGN_NOISE = 0.0008  # m: in the real-object box
 ALIGN_TOLERANCE = 0.001  # m per axis: the expert's alignment dead band
 RESPONSE_NOISE_TICKS = 3  # ticks a perturbed response goes the wrong way (or (low, high))
+HESITATION_PROB = 0.5  # per contact: the response starts after a pause (executed still, labelled)
+HESITATION_TICKS = (3, 8)  # ticks of such a pause, drawn uniformly
 
 
 
@@ -306,12 +314,24 @@ class ScriptedPackingPolicy(LeafSystem):
     variation puts the contact at many places in the camera's view, so a policy must
     take the response from touch and sound rather than from where the object is seen.
     With probability ``response_noise_prob`` per contact the first ticks of the response
-    go a wrong lateral way (one of the four directions, not the response's), then the
-    response goes on: the recovery a policy needs when it starts the wrong way.
+    go a wrong lateral way, then the response goes on: the recovery a policy needs when it
+    starts the wrong way: ``wrong_way="any"`` (default) one of the four directions, not the
+    response's; ``"confusable"`` the way of the response to the base this one is mistaken
+    for (``CONFUSABLE_BASE``: -y on the back shelf, -x on the left one, none on the hard
+    slope, +x on the sponge), the mistake the learned policies make (with ``"any"`` only a
+    quarter of a flat bump's wrong starts go the other flat's way). Session 19 measured it
+    on one set of demonstrations: no better than ``"any"`` (docs/reproduce.md).
     ``response_noise_ticks`` is how many: a whole number (default 3), or (low, high) drawn
     uniformly per perturbation. Longer wrong starts (3-15 ticks, session 15) taught the
     vision-only policy a search (try a way, switch when the peg does not drop, seen in the
     camera), which no person knowing the base demonstrates: it passed 15 of 16 trials.
+    With probability ``hesitation_prob`` a contact whose response starts the right way
+    starts it after a pause instead: for ``hesitation_ticks`` ticks (a whole number or
+    (low, high), default 3-8, 0.3-0.8 s) the arm holds still on the bump, as a person does
+    while feeling what was touched, and the label is already the response. In such a tick
+    nothing the arm does shows the way (no motion in the camera, no slide in the gel's
+    shear or the microphone's scraping), so the label can be read only from what the contact
+    itself feels and sounds like.
     As in DART (Laskey et al., CoRL 2017), the perturbed action is executed (``action``)
     and the expert's own is the label (``expert_action``, what the recorder stores), so a
     policy learns to correct, not to copy the perturbation or its own motion.
@@ -327,6 +347,9 @@ class ScriptedPackingPolicy(LeafSystem):
                  shift: float | None = None, align_noise: float | None = None, noise_prob: float = 0.05,
                  response_noise_prob: float = 0.3,
                  response_noise_ticks: int | tuple[int, int] = RESPONSE_NOISE_TICKS,
+                 wrong_way: str = "any",
+                 hesitation_prob: float = HESITATION_PROB,
+                 hesitation_ticks: int | tuple[int, int] = HESITATION_TICKS,
                  align_tolerance: float = ALIGN_TOLERANCE,
                  approach_clearance: float = 0.008, slide_load: tuple[float, float] = (1.0, 5.0),
                  release_ticks: int = 3, max_slide: float = 0.040, scene_graph=None, plant=None):
@@ -360,6 +383,15 @@ class ScriptedPackingPolicy(LeafSystem):
             raise ValueError(f"response_noise_prob must be in [0, 1], got {response_noise_prob}")
         self._response_noise_prob = float(response_noise_prob)
         self._response_noise_ticks = tick_range(response_noise_ticks, "response_noise_ticks")
+        if wrong_way not in WRONG_WAY_MODES:
+            raise ValueError(f"unknown wrong_way {wrong_way!r}; allowed: {', '.join(WRONG_WAY_MODES)}")
+        self._wrong_way = wrong_way
+        other = CONFUSABLE_BASE.get(scene.base_name)
+        self._confused_way = None if other is None else _SHIFT.get(EXPERT_RESPONSE[other], (0, 0))
+        if not 0.0 <= hesitation_prob <= 1.0:
+            raise ValueError(f"hesitation_prob must be in [0, 1], got {hesitation_prob}")
+        self._hesitation_prob = float(hesitation_prob)
+        self._hesitation_ticks = tick_range(hesitation_ticks, "hesitation_ticks")
         self._approach_clearance = approach_clearance
         self._base_code = base_code(scene.base_name)
         self._p_target = pocket_centre_W(scene)
@@ -383,7 +415,7 @@ class ScriptedPackingPolicy(LeafSystem):
         rng = np.random.default_rng([seed, 2, self._base_code])
         return {
             "phase": ALIGN, "count": 0, "shift_dir": (0, 0), "avoided": (), "slid": 0,
-            "wrong_dir": (0, 0), "wrong_left": 0,
+            "wrong_dir": (0, 0), "wrong_left": 0, "still_left": 0,
             "target_xy": self._p_target[:2] + rng.uniform(-self._align_noise, self._align_noise, 2),
             "rng": rng.bit_generator.state,
         }
@@ -443,7 +475,14 @@ class ScriptedPackingPolicy(LeafSystem):
                         and rng.random() < self._response_noise_prob):
                     lo, hi = self._response_noise_ticks
                     mem["wrong_left"] = lo if lo == hi else int(rng.integers(lo, hi + 1))
-                    mem["wrong_dir"] = _WRONG_WAYS[int(rng.integers(len(_WRONG_WAYS)))]
+                    if self._wrong_way == "confusable" and self._confused_way is not None:
+                        mem["wrong_dir"] = self._confused_way
+                    else:
+                        mem["wrong_dir"] = _WRONG_WAYS[int(rng.integers(len(_WRONG_WAYS)))]
+                elif (self.response != "by_contact" and self._hesitation_prob > 0
+                        and rng.random() < self._hesitation_prob):
+                    lo, hi = self._hesitation_ticks
+                    mem["still_left"] = lo if lo == hi else int(rng.integers(lo, hi + 1))
                 kind, direction = self._contact_response(context, mem)
                 if kind == "push":
                     phase = INSERT
@@ -479,6 +518,9 @@ class ScriptedPackingPolicy(LeafSystem):
                 wrong = (-wrong[0], -wrong[1])
             executed[:2] = wrong
             mem["wrong_left"] -= 1
+        elif mem["still_left"] > 0:
+            executed[:] = 0.0
+            mem["still_left"] -= 1
         elif phase in (ALIGN, INSERT) and rng.random() < self._noise_prob:
             executed[:2] = rng.integers(-1, 2, size=2)
         mem["phase"] = phase
