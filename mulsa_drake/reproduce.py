@@ -172,9 +172,10 @@ PRESETS: dict[str, ReproducePreset] = {
         # 18). A trial's seed fixes it, so these are the first 3 and 2 of those runs' trials:
         # on run 30's own trials they give the same findings, every packing average within
         # 0.08, and pouring errors within 0.6 g but for V (27.3 -> 39.3 g) and V+A+T (7.3 ->
-        # 10.5 g); run 32 took 42.3 min. Within a method and base the trials mostly agree (run
-        # 30: 25 of 28 bases all-or-nothing); a base's 95 % Wilson interval at 3 of 3 is [0.44,
-        # 1.00]: the findings compare averages over bases or pairs of bases.
+        # 10.5 g); run 32 took 42.3 min, run 34 (session 19) 41.2 min. Within a method and base
+        # the trials mostly agree (run 30: 25 of 28 bases all-or-nothing); a base's 95 % Wilson
+        # interval at 3 of 3 is [0.44, 1.00]: the findings compare averages over bases or pairs
+        # of bases.
         real_objects=False, packing_trials_per_base=3, pouring_trials_per_mass=2, train_quick=True,
         # With 5 pouring demonstrations per initial mass the small policies stopped 6-8 g short
         # at 60 g or never poured (V+A+T 17.9 g error at 60 g); with 10 per mass, 2.8 g.

@@ -73,6 +73,17 @@ def test_expert_rejects_bad_settings(packing_scenario_factory):
             packing.ScriptedPackingPolicy(scene, **kw)
 
 
+def _expert_episode(scenario, seed: int, **expert_kw):
+    """One expert episode recorded: (outcome, arrays, labels, executed actions as ints)."""
+    from mulsa_drake.data.recorder import EpisodeRecorder
+
+    loop = _loop(scenario, lambda st: packing.make_expert(st, noise_prob=0.0, **expert_kw))
+    rec = EpisodeRecorder(loop)
+    outcome = loop.run(seed, on_tick=rec.on_tick, observers=rec.observers())
+    arrays = rec.arrays()
+    return outcome, arrays, arrays["action"].astype(int), arrays["action.executed"].astype(int)
+
+
 @pytest.mark.parametrize("wrong_way, lo, hi", [("confusable", 3, 6), ("any", 10, 15)])
 def test_dart_perturbed_response_runs_and_the_label_stays_the_experts(wrong_way, lo, hi,
                                                                       packing_scenario_factory):
@@ -82,16 +93,10 @@ def test_dart_perturbed_response_runs_and_the_label_stays_the_experts(wrong_way,
     still inserts, its way back under the same light load. The confusable wrong way is the
     left shelf's response, -y (after 10-15 ticks of it the peg, 5-7.5 mm further -y, tilts
     on the way back: seed 100)."""
-    from mulsa_drake.data.recorder import EpisodeRecorder
-
-    loop = _loop(packing_scenario_factory("back_flat"),
-                 lambda st: packing.make_expert(st, noise_prob=0.0, response_noise_prob=1.0,
-                                                response_noise_ticks=(lo, hi), wrong_way=wrong_way))
-    rec = EpisodeRecorder(loop)
-    outcome = loop.run(SEEDS[0], on_tick=rec.on_tick, observers=rec.observers())
+    outcome, arrays, lab, ex = _expert_episode(packing_scenario_factory("back_flat"), SEEDS[0],
+                                               response_noise_prob=1.0, response_noise_ticks=(lo, hi),
+                                               wrong_way=wrong_way)
     assert outcome.success, outcome
-    arrays = rec.arrays()
-    lab, ex = arrays["action"].astype(int), arrays["action.executed"].astype(int)
     differ = np.flatnonzero((lab != ex).any(1))
     k = differ[0]
     n = int(np.argmax(np.diff(np.append(differ, -1)) != 1)) + 1  # the first run of perturbed ticks
@@ -107,12 +112,9 @@ def test_dart_perturbed_response_runs_and_the_label_stays_the_experts(wrong_way,
     np.testing.assert_array_equal(ex[:, 2], lab[:, 2])  # the load regulation is the expert's
     assert lab[k - 1].tolist() == [0, 0, -1]  # the response's first tick: descending until then
     # Without perturbations the label is what ran.
-    loop = _loop(packing_scenario_factory("back_flat"),
-                 lambda st: packing.make_expert(st, noise_prob=0.0, response_noise_prob=0.0,
-                                                hesitation_prob=0.0))
-    rec = EpisodeRecorder(loop)
-    loop.run(SEEDS[0], on_tick=rec.on_tick, observers=rec.observers())
-    np.testing.assert_array_equal(rec.arrays()["action"], rec.arrays()["action.executed"])
+    _, _, lab, ex = _expert_episode(packing_scenario_factory("back_flat"), SEEDS[0],
+                                    response_noise_prob=0.0, hesitation_prob=0.0)
+    np.testing.assert_array_equal(lab, ex)
 
 
 def test_a_hesitation_holds_still_on_the_shelf_with_the_response_as_label(packing_scenario_factory):
@@ -120,17 +122,11 @@ def test_a_hesitation_holds_still_on_the_shelf_with_the_response_as_label(packin
     with the left shelf while the label is already the response (slide -y): the peg stays
     pressed on the shelf (the load the grasp carries stays above 1 N, so touch carries the
     contact through the pause) without moving laterally, and the expert then inserts."""
-    from mulsa_drake.data.recorder import EpisodeRecorder
-
     lo, hi = 4, 6
-    loop = _loop(packing_scenario_factory("left_flat"),
-                 lambda st: packing.make_expert(st, noise_prob=0.0, response_noise_prob=0.0,
-                                                hesitation_prob=1.0, hesitation_ticks=(lo, hi)))
-    rec = EpisodeRecorder(loop)
-    outcome = loop.run(SEEDS[1], on_tick=rec.on_tick, observers=rec.observers())
+    outcome, arrays, lab, ex = _expert_episode(packing_scenario_factory("left_flat"), SEEDS[1],
+                                               response_noise_prob=0.0, hesitation_prob=1.0,
+                                               hesitation_ticks=(lo, hi))
     assert outcome.success, outcome
-    arrays = rec.arrays()
-    lab, ex = arrays["action"].astype(int), arrays["action.executed"].astype(int)
     differ = np.flatnonzero((lab != ex).any(1))
     k, n = differ[0], len(differ)
     assert lo <= n <= hi and differ.tolist() == list(range(k, k + n))  # one pause, at one contact
