@@ -315,7 +315,7 @@ class ScriptedPackingPolicy(LeafSystem):
     take the response from touch and sound rather than from where the object is seen.
     With probability ``response_noise_prob`` per contact the first ticks of the response
     go a wrong lateral way, then the response goes on: the recovery a policy needs when it
-    starts the wrong way: ``wrong_way="any"`` (default) one of the four directions, not the
+    starts the wrong way. ``wrong_way="any"`` (default) one of the four directions, not the
     response's; ``"confusable"`` the way of the response to the base this one is mistaken
     for (``CONFUSABLE_BASE``: -y on the back shelf, -x on the left one, none on the hard
     slope, +x on the sponge), the mistake the learned policies make (with ``"any"`` only a
@@ -471,18 +471,15 @@ class ScriptedPackingPolicy(LeafSystem):
         if phase == DESCEND or resume:
             a[:] = [0, 0, -1]
             if contact:
-                if (self.response != "by_contact" and self._response_noise_prob > 0
-                        and rng.random() < self._response_noise_prob):
-                    lo, hi = self._response_noise_ticks
-                    mem["wrong_left"] = lo if lo == hi else int(rng.integers(lo, hi + 1))
-                    if self._wrong_way == "confusable" and self._confused_way is not None:
-                        mem["wrong_dir"] = self._confused_way
-                    else:
-                        mem["wrong_dir"] = _WRONG_WAYS[int(rng.integers(len(_WRONG_WAYS)))]
-                elif (self.response != "by_contact" and self._hesitation_prob > 0
-                        and rng.random() < self._hesitation_prob):
-                    lo, hi = self._hesitation_ticks
-                    mem["still_left"] = lo if lo == hi else int(rng.integers(lo, hi + 1))
+                if self.response != "by_contact":
+                    if self._response_noise_prob > 0 and rng.random() < self._response_noise_prob:
+                        mem["wrong_left"] = _draw_ticks(rng, self._response_noise_ticks)
+                        if self._wrong_way == "confusable" and self._confused_way is not None:
+                            mem["wrong_dir"] = self._confused_way
+                        else:
+                            mem["wrong_dir"] = _WRONG_WAYS[int(rng.integers(len(_WRONG_WAYS)))]
+                    elif self._hesitation_prob > 0 and rng.random() < self._hesitation_prob:
+                        mem["still_left"] = _draw_ticks(rng, self._hesitation_ticks)
                 kind, direction = self._contact_response(context, mem)
                 if kind == "push":
                     phase = INSERT
@@ -528,6 +525,12 @@ class ScriptedPackingPolicy(LeafSystem):
         state.get_mutable_abstract_state(int(self._mem)).set_value(mem)
         state.get_mutable_discrete_state(self._action).SetFromVector(executed)
         state.get_mutable_discrete_state(self._label).SetFromVector(a)
+
+
+def _draw_ticks(rng, ticks: tuple[int, int]) -> int:
+    """A perturbation's length in ticks from its (low, high) range (no draw when fixed)."""
+    lo, hi = ticks
+    return lo if lo == hi else int(rng.integers(lo, hi + 1))
 
 
 def _hard_geometries(plant, scene_graph, scene: PackingScene):
