@@ -279,6 +279,18 @@ def test_placement_jitter_re_places_the_fixed_cup_between_demonstrations():
     for a, b in zip(fixed, jittered, strict=True):
         assert (a["start_tilt_deg"], a["start_offset"]) == (b["start_tilt_deg"], b["start_offset"])
     assert starts(0.0, test=True)[2] == starts(0.01, test=True)[2]
+    # A seed's start is the scene's, the same for both initial masses (paired), so nothing
+    # in view tells a 60 g demonstration or trial from a 100 g one; the person's variations
+    # (reaction lag, stop bias, ...) are drawn per mass.
+    n_seeds = 8
+    for test in (False, True):
+        by_mass = []
+        for m0 in (60.0, 100.0):
+            sc_m = Scenario(task="pouring")
+            sc_m.pouring.initial_mass_g, sc_m.pouring.placement_jitter, sc_m.pouring.test_trial = m0, 0.01, test
+            by_mass.append([pouring.PouringTask(sc_m.validate()).start(None, s) for s in range(n_seeds)])
+        assert by_mass[0] == by_mass[1]
+        assert len({round(b["fixed_cup_shift"], 9) for b in by_mass[0]}) == n_seeds
     # The plant puts the cup (and its scale) there.
     sc.camera.enabled = False
     st = build_station(sc)

@@ -51,8 +51,9 @@ STREAM_DRIFT_SPEED = 0.10  # m/s: horizontal speed the expert assumes for the st
 
 
 def mass_code(initial_mass_g: float) -> int:
-    """A stable integer per initial mass (mg), mixed into the episode's random streams, so
-    the 60 g and 100 g demonstrations of one seed do not share their start and variation."""
+    """A stable integer per initial mass (mg), mixed into the expert's random stream, so the
+    60 g and 100 g demonstrations of one seed do not share the person's variations (the
+    start, the scene of the seed, is shared: :meth:`PouringTask.start`)."""
     return int(round(1e3 * initial_mass_g))
 
 
@@ -311,11 +312,18 @@ class PouringTask:
     def start(self, station, seed: int) -> dict:
         """The episode's random start (from ``seed``): tilt, offset, and the fixed cup's shift
         (a test trial's, else the placement jitter's; drawn last, so that neither moves the
-        tilt or the offset of the same seed)."""
+        tilt or the offset of the same seed).
+
+        The start is the seed's alone, the same for both initial masses (a paired design):
+        the 60 g and 100 g demonstrations of a seed start alike and find the cup in one
+        place, and so do the test trials, so nothing in view tells the masses apart. (With
+        the masses drawn apart, 3 of the 4 demonstrations with the cup over 14 mm to +x were
+        100 g ones in run 34, and vision only turned back early at 60 g on the two test cups
+        at +9.5 and +10.1 mm.)"""
         if seed < 0:
             raise ValueError(f"seed must be a non-negative integer, got {seed}")
         p = self.params
-        rng = np.random.default_rng([seed, 21, mass_code(p.initial_mass_g)])
+        rng = np.random.default_rng([seed, 21])
         tilt = math.radians(rng.uniform(*p.start_tilt_deg_range))
         offset = float(rng.uniform(*p.start_offset_range))
         shift = 0.0
