@@ -265,9 +265,9 @@ def test_open_loop_schedule_tuned_for_60_g_misses_with_100_g():
 def test_placement_jitter_re_places_the_fixed_cup_between_demonstrations():
     """Demonstrations may put the fixed cup back within +-jitter (a person re-places it after
     emptying it); the start's tilt and offset and the test trials' shift do not change."""
-    def starts(jitter, test=False, n=20):
+    def starts(jitter, test=False, n=20, m0=60.0):
         sc = Scenario(task="pouring")
-        sc.pouring.initial_mass_g, sc.pouring.placement_jitter, sc.pouring.test_trial = 60.0, jitter, test
+        sc.pouring.initial_mass_g, sc.pouring.placement_jitter, sc.pouring.test_trial = m0, jitter, test
         task = pouring.PouringTask(sc.validate())
         return sc, task, [task.start(None, s) for s in range(n)]
 
@@ -284,11 +284,7 @@ def test_placement_jitter_re_places_the_fixed_cup_between_demonstrations():
     # (reaction lag, stop bias, ...) are drawn per mass.
     n_seeds = 8
     for test in (False, True):
-        by_mass = []
-        for m0 in (60.0, 100.0):
-            sc_m = Scenario(task="pouring")
-            sc_m.pouring.initial_mass_g, sc_m.pouring.placement_jitter, sc_m.pouring.test_trial = m0, 0.01, test
-            by_mass.append([pouring.PouringTask(sc_m.validate()).start(None, s) for s in range(n_seeds)])
+        by_mass = [starts(0.01, test, n_seeds, m0)[2] for m0 in (60.0, 100.0)]
         assert by_mass[0] == by_mass[1]
         assert len({round(b["fixed_cup_shift"], 9) for b in by_mass[0]}) == n_seeds
     # The plant puts the cup (and its scale) there.
