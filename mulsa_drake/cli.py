@@ -238,6 +238,36 @@ def _add_reproduce_parser(sub) -> None:
     rp.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
+def _add_env_parser(sub) -> None:
+    en = sub.add_parser("env", help="this machine and the library's runtime: versions, cores, malloc",
+                        description="Python, Drake and torch versions, the cores, and the malloc this process "
+                        "and the worker processes run on (MULSA_MALLOC: auto | system | a library's path).")
+    en.add_argument("--json", action="store_true", help="one JSON object on stdout")
+
+
+def cmd_env(args) -> int:
+    import os
+    import platform
+    from importlib.metadata import version
+
+    import torch
+
+    from mulsa_drake.parallel import loaded_allocator, worker_allocator
+
+    try:
+        workers = worker_allocator()
+    except ValueError as e:
+        raise CliError(str(e)) from None
+    info = {"python": platform.python_version(), "drake": version("drake"),
+            "torch": torch.__version__, "cores": os.cpu_count(), "malloc": loaded_allocator() or "system",
+            "worker_malloc": workers or "system"}
+    if args.json:
+        print(json.dumps(info))
+    else:
+        print("\n".join(f"{k}: {v}" for k, v in info.items()))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="mulsa",
@@ -251,6 +281,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_teleop_parser(sub)
     _add_evaluate_parser(sub)
     _add_reproduce_parser(sub)
+    _add_env_parser(sub)
     return parser
 
 
@@ -494,14 +525,44 @@ def cmd_reproduce(args) -> int:
 
 
 COMMANDS = {"run": cmd_run, "collect": cmd_collect, "dataset": cmd_dataset, "train": cmd_train,
-            "teleop": cmd_teleop, "evaluate": cmd_evaluate, "reproduce": cmd_reproduce}
+            "teleop": cmd_teleop, "evaluate": cmd_evaluate, "reproduce": cmd_reproduce, "env": cmd_env}
+
+_REEXEC = "_MULSA_REEXECUTED"
+
+
+def _restart_on_allocator() -> None:
+    """Runs this command again, at once, on the worker processes' malloc
+    (:func:`mulsa_drake.parallel.resolve_allocator`) when this process does not have it:
+    one-process work (``mulsa train``, ``mulsa run``) then gains as much as the workers
+    (a training epoch: 0.77 times as long). Once only (``_MULSA_REEXECUTED``)."""
+    import os
+
+    from mulsa_drake.parallel import allocator_environ, loaded_allocator
+
+    if os.environ.get(_REEXEC) or loaded_allocator() is not None:
+        return
+    try:
+        env = allocator_environ()
+    except ValueError as e:
+        print(f"mulsa: error: {e}", file=sys.stderr)
+        sys.exit(2)
+    if "LD_PRELOAD" not in env or env["LD_PRELOAD"] == os.environ.get("LD_PRELOAD"):
+        return
+    env[_REEXEC] = "1"
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os.execve(sys.executable, [sys.executable, "-m", "mulsa_drake.cli", *sys.argv[1:]], env)
 
 
 def main(argv: list[str] | None = None) -> int:
+    """The command line; ``argv`` None (the installed ``mulsa``) reads ``sys.argv`` and first
+    restarts on the bundled malloc (:func:`_restart_on_allocator`)."""
     import logging
 
     from mulsa_drake.parallel import no_numpy_huge_pages
 
+    if argv is None:
+        _restart_on_allocator()
     logging.getLogger("drake").setLevel(logging.WARNING)
     no_numpy_huge_pages()
     parser = build_parser()

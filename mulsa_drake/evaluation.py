@@ -28,10 +28,9 @@ from __future__ import annotations
 import csv
 import json
 import math
-import multiprocessing as mp
 import os
 import time
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, wait
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -40,7 +39,7 @@ import numpy as np
 
 from mulsa_drake.config import Scenario, dump_scenario, load_scenario
 from mulsa_drake.io import write_text_atomic
-from mulsa_drake.parallel import init_worker
+from mulsa_drake.parallel import worker_pool
 
 EVAL_SEED_OFFSET = 100000
 CONTACT_THRESHOLD_N = 1.0
@@ -382,8 +381,7 @@ def evaluate_plans(plans: list[EvaluationPlan], *, workers: int | None = None, p
 
     bar = tqdm(total=len(jobs), desc=desc, unit="trial", disable=not progress, dynamic_ncols=True)
     t_last = time.perf_counter()
-    ctx = mp.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=init_worker) as pool:
+    with worker_pool(workers) as pool:
         pending = {pool.submit(_run_one, (plans[k].media_scenario_yaml if v or r else plans[k].scenario_yaml)[c],
                                plans[k].checkpoint, plans[k].policy_kw,
                                seed, str(plans[k].out), v, r): k

@@ -8,15 +8,109 @@ factor 1.64 alone; two at once, 0.75 each with the default pools and 1.55-1.58 e
 one thread per process.
 
 They also keep numpy from asking the kernel for transparent huge pages
-(:func:`no_numpy_huge_pages`).
+(:func:`no_numpy_huge_pages`), and run on gperftools' tcmalloc where the bootstrap installed
+it (:func:`resolve_allocator`, ``LD_PRELOAD``): glibc's malloc took 14 % of a
+demonstration's CPU (Drake's SAP solver and hydroelastic clipping allocate every step).
+Measured side by side (benchmarks/bench_allocator.py), a packing demonstration took 0.82
+times as long with it, a packing trial 0.84, a training epoch 0.77, with bit-identical data,
+traces and weights.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import multiprocessing as mp
 import os
+import sys
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
 
 _THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+#: Environment variable that picks the worker processes' malloc: ``auto`` (default: the
+#: bundled tcmalloc if installed, else the system's), ``system``, or a shared library's path.
+ALLOCATOR_ENV = "MULSA_MALLOC"
+#: The bootstrap's tcmalloc (scripts/fetch_tcmalloc.py), inside the environment.
+BUNDLED_ALLOCATOR = Path(sys.prefix) / "lib" / "mulsa_native" / "libtcmalloc_minimal.so.4"
+
+
+def resolve_allocator(value: str | None = None) -> Path | None:
+    """The malloc library worker processes preload (None: the system's), from ``value`` or
+    else ``$MULSA_MALLOC``: ``auto`` / unset (:data:`BUNDLED_ALLOCATOR` when it exists),
+    ``system``, or the path of a shared library (which must exist)."""
+    v = os.environ.get(ALLOCATOR_ENV, "auto") if value is None else value
+    v = v.strip()
+    if v in ("", "auto"):
+        return BUNDLED_ALLOCATOR if BUNDLED_ALLOCATOR.is_file() else None
+    if v == "system":
+        return None
+    p = Path(v).expanduser()
+    if not p.is_file():
+        raise ValueError(f"{ALLOCATOR_ENV}={v!r}: no such file; allowed: 'auto' (the bundled tcmalloc when "
+                         "installed), 'system', or the path of a malloc shared library")
+    return p.resolve()
+
+
+def loaded_allocator(pid: int | str = "self") -> str | None:
+    """The preloaded malloc library mapped into process ``pid`` (a tcmalloc, jemalloc or
+    mimalloc path), or None: that process runs on glibc's malloc."""
+    try:
+        maps = Path(f"/proc/{pid}/maps").read_text()
+    except OSError:
+        return None
+    for line in maps.splitlines():
+        path = line.split(maxsplit=5)[-1] if line.count(" ") >= 5 else ""
+        if any(k in Path(path).name for k in ("tcmalloc", "jemalloc", "mimalloc")):
+            return path
+    return None
+
+
+def allocator_environ(env: dict | None = None, value: str | None = None) -> dict:
+    """A copy of ``env`` (default: this process's environment) whose ``LD_PRELOAD`` starts
+    with :func:`resolve_allocator`'s library, for the processes started with it."""
+    out = dict(os.environ if env is None else env)
+    lib = resolve_allocator(value)
+    if lib is not None:
+        rest = [p for p in out.get("LD_PRELOAD", "").split(":") if p and p != str(lib)]
+        out["LD_PRELOAD"] = ":".join([str(lib)] + rest)
+        # tcmalloc reports every allocation above 1 GiB on stderr unless told otherwise.
+        out.setdefault("TCMALLOC_LARGE_ALLOC_REPORT_THRESHOLD", str(1 << 40))
+    return out
+
+
+@contextlib.contextmanager
+def allocator_for_children():
+    """While open, processes this one starts (multiprocessing's spawn execs a fresh
+    interpreter with ``os.environ``) preload :func:`resolve_allocator`'s malloc; the
+    environment is restored on exit."""
+    saved = {k: os.environ.get(k) for k in ("LD_PRELOAD", "TCMALLOC_LARGE_ALLOC_REPORT_THRESHOLD")}
+    os.environ.update({k: v for k, v in allocator_environ().items() if k in saved})
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+@contextlib.contextmanager
+def worker_pool(workers: int):
+    """The library's process pool: ``workers`` spawned processes, each set up by
+    :func:`init_worker` and running on :func:`resolve_allocator`'s malloc (the pool starts
+    its processes inside this block, whose environment preloads it)."""
+    with allocator_for_children(), ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
+                                                       initializer=init_worker) as pool:
+        yield pool
+
+
+def worker_allocator() -> str | None:
+    """The malloc library a worker of :func:`worker_pool` has loaded (None: the system's),
+    asked of a fresh one-worker pool."""
+    with worker_pool(1) as pool:
+        return pool.submit(loaded_allocator).result()
 
 
 def no_numpy_huge_pages(off: bool = True) -> None:

@@ -451,17 +451,15 @@ def train_all(task: str, methods: list[str], data: Path, out: Path, preset: Repr
         cache: dict = {}
         done = {j: train_stage(task, j[0], data, out, preset, progress, log, cache, j[1]) for j in jobs}
         return {m: [done[(m, k)] for k in range(preset.train_seeds)] for m in methods}
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures import as_completed
 
     from tqdm import tqdm
 
     done = {}
     bar = tqdm(total=len(jobs), desc=f"training ({task})", unit="run", disable=not progress, dynamic_ncols=True)
-    from mulsa_drake.parallel import init_worker
+    from mulsa_drake.parallel import worker_pool
 
-    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
-                             initializer=init_worker) as pool:
+    with worker_pool(workers) as pool:
         futs = {pool.submit(_train_worker, task, m, str(data), str(out), preset, k): (m, k) for m, k in jobs}
         for f in as_completed(futs):
             m, k = futs[f]

@@ -46,3 +46,9 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   "$venv/bin/python" -m pip install -e ".[dev]"
   echo "$want" > "$stamp"
 fi
+
+# gperftools' tcmalloc for the worker processes (mulsa_drake.parallel; 10-25 % faster here,
+# bit-identical results). Fetched once; without it everything runs on the system malloc.
+if [ ! -f "$venv/lib/mulsa_native/libtcmalloc_minimal.so.4" ]; then
+  "$venv/bin/python" scripts/fetch_tcmalloc.py "$venv/lib/mulsa_native" || true
+fi

@@ -3,13 +3,18 @@ but a station can only be wired into one closed loop, so loops are cached)."""
 
 from __future__ import annotations
 
+import os
+
 import pytest
 
-from mulsa_drake.parallel import init_worker
+from mulsa_drake.parallel import allocator_environ, init_worker
 
 # pytest -n 2 runs two processes on two cores: one native thread each, as the library's
 # own worker pools do (mulsa_drake.parallel).
 init_worker()
+# ... and on the same malloc: the test processes pytest-xdist starts after this (and every
+# process they start) preload the bundled tcmalloc (MULSA_MALLOC picks another).
+os.environ.update(allocator_environ())
 
 
 @pytest.fixture(autouse=True)

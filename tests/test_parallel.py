@@ -39,3 +39,103 @@ def test_a_spawned_worker_keeps_numpy_off_huge_pages(monkeypatch):
     with ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"), initializer=init_worker) as pool:
         was_on, env = pool.submit(_huge_pages).result()
     assert not was_on and env == "0"
+
+
+# ------------------------------------------------------------------ malloc
+def test_worker_processes_run_with_tcmalloc():
+    """The bootstrap installs gperftools' tcmalloc (scripts/fetch_tcmalloc.py) and every
+    worker process preloads it; this process's environment is left as it was."""
+    import os
+
+    from mulsa_drake.parallel import BUNDLED_ALLOCATOR, loaded_allocator, worker_pool
+
+    assert BUNDLED_ALLOCATOR.is_file(), "run scripts/bootstrap.sh: it installs the bundled tcmalloc"
+    before = os.environ.get("LD_PRELOAD")
+    with worker_pool(1) as pool:
+        loaded = pool.submit(loaded_allocator).result()
+    assert loaded == str(BUNDLED_ALLOCATOR)
+    assert os.environ.get("LD_PRELOAD") == before
+
+
+def test_malloc_system_and_a_bad_choice(monkeypatch):
+    import pytest
+
+    from mulsa_drake.parallel import loaded_allocator, resolve_allocator, worker_pool
+
+    monkeypatch.setenv("MULSA_MALLOC", "system")
+    monkeypatch.delenv("LD_PRELOAD", raising=False)  # the test process's own (conftest)
+    with worker_pool(1) as pool:
+        assert pool.submit(loaded_allocator).result() is None
+    with pytest.raises(ValueError, match=r"MULSA_MALLOC='/no/such/libmalloc.so'.*allowed: 'auto'"):
+        resolve_allocator("/no/such/libmalloc.so")
+    monkeypatch.setenv("MULSA_MALLOC", "/no/such/libmalloc.so")
+    with pytest.raises(ValueError, match="no such file"):
+        with worker_pool(1):
+            pass
+
+
+def _episode_digest(malloc: str) -> tuple[str, str | None, float]:
+    """A short packing demonstration, every sensor on, recorded in this (worker) process:
+    the SHA-1 of all its arrays, the malloc it ran on, the left gel's peak contact force (N)."""
+    import hashlib
+
+    import numpy as np
+
+    from mulsa_drake.config import Scenario
+    from mulsa_drake.data.recorder import record_episode
+    from mulsa_drake.parallel import loaded_allocator
+
+    sc = Scenario()
+    sc.packing.base = "left_flat"
+    sc.packing.time_limit = 2.5
+    sc.camera.width, sc.camera.height = 64, 48
+    sc.gelsight.sensor.image_width, sc.gelsight.sensor.image_height = 80, 60
+    sc.gelsight.sensor.pixel_size_mm = 0.3
+    rec = record_episode(sc.validate(), seed=7)
+    h = hashlib.sha1()
+    for k in sorted(rec.arrays):
+        h.update(k.encode())
+        h.update(np.ascontiguousarray(rec.arrays[k]).tobytes())
+    force = np.linalg.norm(rec.arrays["observation.tactile.wrench_left"][:, 3:], axis=1)
+    return h.hexdigest(), loaded_allocator(), float(np.max(force))
+
+
+def test_an_episode_is_bit_identical_on_tcmalloc_and_the_system_malloc(monkeypatch):
+    """The allocator changes the time, not one bit of the physics or the sensors."""
+    from mulsa_drake.parallel import BUNDLED_ALLOCATOR, worker_pool
+
+    runs = {}
+    for malloc in ("system", "auto"):
+        monkeypatch.setenv("MULSA_MALLOC", malloc)
+        monkeypatch.delenv("LD_PRELOAD", raising=False)
+        with worker_pool(1) as pool:
+            runs[malloc] = pool.submit(_episode_digest, malloc).result()
+    assert runs["system"][1] is None and runs["auto"][1] == str(BUNDLED_ALLOCATOR)
+    assert runs["system"][2] > 1.0, "the gel should grip the peg"  # N
+    assert runs["system"][0] == runs["auto"][0]
+
+
+def test_the_command_line_restarts_on_tcmalloc():
+    """``mulsa`` restarts itself once on the bundled malloc (one-process commands such as
+    ``mulsa train`` gain as much as the workers); ``MULSA_MALLOC`` overrides it."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    from mulsa_drake.parallel import BUNDLED_ALLOCATOR
+
+    env = {k: v for k, v in os.environ.items() if k not in ("LD_PRELOAD", "MULSA_MALLOC")}
+
+    def mulsa_env(**extra):
+        return subprocess.run([sys.executable, "-m", "mulsa_drake.cli", "env", "--json"], capture_output=True,
+                              text=True, timeout=120, env={**env, **extra})
+
+    out = mulsa_env()
+    assert out.returncode == 0, out.stderr
+    info = json.loads(out.stdout)
+    assert info["malloc"] == info["worker_malloc"] == str(BUNDLED_ALLOCATOR)
+    info = json.loads(mulsa_env(MULSA_MALLOC="system").stdout)
+    assert info["malloc"] == info["worker_malloc"] == "system"
+    bad = mulsa_env(MULSA_MALLOC="jemalloc")
+    assert bad.returncode == 2 and "MULSA_MALLOC='jemalloc'" in bad.stderr and "allowed" in bad.stderr

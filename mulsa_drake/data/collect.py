@@ -18,17 +18,16 @@ Pass a ``seed_offset`` away from the demonstrations' seeds and the evaluation's 
 from __future__ import annotations
 
 import copy
-import multiprocessing as mp
 import os
 import time
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from mulsa_drake.config import Scenario, dump_scenario, load_scenario
 from mulsa_drake.data.recorder import condition_of, episode_id
 from mulsa_drake.data.store import Dataset, DatasetError
-from mulsa_drake.parallel import init_worker
+from mulsa_drake.parallel import worker_pool
 
 
 @dataclass
@@ -171,8 +170,7 @@ def collect(base: Scenario, conditions: list[str], demos_per_condition: int, out
                 pending[fut] = c
                 inflight += 1
 
-    ctx = mp.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=init_worker) as pool:
+    with worker_pool(workers) as pool:
         schedule(pool)
         while pending:
             done, _ = wait(list(pending), return_when=FIRST_COMPLETED)
