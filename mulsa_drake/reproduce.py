@@ -862,11 +862,16 @@ def write_report(out: Path, preset: ReproducePreset, report: ReproduceReport) ->
             lines.append(f"| {r.task} | {LABELS[r.method]}{seed} | "
                          f"{'-' if acc is None else f'{acc:.3f}'} ({tr.get('best_epoch')}) | "
                          f"{tr.get('wall_s') or '-'} | {s['wall_time']:.0f} | {Path(s['eval_dir']).relative_to(out)} |")
+    from mulsa_drake.parallel import resolve_allocator
+
+    malloc = resolve_allocator()
+    malloc = malloc.name if malloc is not None else "system"
     lines += ["", "Stage wall times (s): " + ", ".join(f"{k} {v:.0f}" for k, v in report.stage_times.items())
               + f"; total {report.wall_time / 60:.1f} min (this invocation; stages resumed from an earlier "
-              "run take ~0 s).", ""]
+              f"run take ~0 s); worker processes' malloc: {malloc}.", ""]
     path = write_text_atomic(out / "report.md", "\n".join(lines))
     summary = {"preset": preset.to_dict(), "wall_time_s": report.wall_time, "stage_times_s": report.stage_times,
+               "worker_malloc": malloc,
                "findings": [{"finding": t, "holds": h, "evidence": e} for t, h, e in report.findings],
                "results": [dataclasses.asdict(r) for r in report.results]}
     write_text_atomic(out / "report.json", json.dumps(summary, indent=1, default=str))

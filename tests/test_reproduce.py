@@ -84,6 +84,9 @@ def test_toy_reproduction_writes_the_report(toy_run):
     assert (out / "eval" / "packing" / "mulsa_vat" / "videos").is_dir()
     summary = json.loads((out / "report.json").read_text())
     assert summary["preset"]["name"] == "toy" and len(summary["results"]) == 4
+    # the stage times say which malloc the workers ran on (bundled tcmalloc, see test_parallel)
+    assert summary["worker_malloc"] == "libtcmalloc_minimal.so.4"
+    assert "worker processes' malloc: libtcmalloc_minimal.so.4" in (out / "report.md").read_text()
     # pouring trials are test trials (fixed cup shifted)
     assert any("pouring" in m and "trained 1 epochs" in m for m in logs)
 
