@@ -11,9 +11,9 @@ They also keep numpy from asking the kernel for transparent huge pages
 (:func:`no_numpy_huge_pages`), and run on gperftools' tcmalloc where the bootstrap installed
 it (:func:`resolve_allocator`, ``LD_PRELOAD``): glibc's malloc took 14 % of a
 demonstration's CPU (Drake's SAP solver and hydroelastic clipping allocate every step).
-Measured side by side (benchmarks/bench_allocator.py), a packing demonstration took 0.82
-times as long with it, a packing trial 0.84, a training epoch 0.77, with bit-identical data,
-traces and weights.
+Measured side by side (benchmarks/bench_allocator.py), with it a packing demonstration took
+0.76 times the CPU, a pouring one 0.91, a packing trial 0.91, a training epoch 0.89 (0.77 on
+the study's pouring data), with bit-identical data, traces and weights.
 """
 
 from __future__ import annotations

@@ -5,8 +5,8 @@ library's worker processes (mulsa_drake.parallel: LD_PRELOAD).
 
 Where it matters: glibc's malloc costs 14 % of a demonstration's CPU here (Drake's contact
 solver and hydroelastic clipping allocate per step); with tcmalloc a packing demonstration
-takes 0.82 times as long, a training epoch 0.77 times, with bit-identical results
-(benchmarks/bench_allocator.py). Standard library only: the .deb comes from apt
+takes 0.76 times the CPU, a pouring one, a trial or a training epoch 0.77-0.91 times, with
+bit-identical results (benchmarks/bench_allocator.py). Standard library only: the .deb comes from apt
 (``apt-get download``, the machine's own mirror and proxy) or else from deb.debian.org,
 is checked against its pinned SHA-256 and unpacked without dpkg. Idempotent. On failure it
 says why and exits 0: everything runs without it, only slower (the test suite then fails
