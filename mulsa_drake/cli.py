@@ -537,18 +537,17 @@ def _restart_on_allocator() -> None:
     (a training epoch: 0.77 times as long). Once only (``_MULSA_REEXECUTED``)."""
     import os
 
-    from mulsa_drake.parallel import allocator_environ, loaded_allocator
+    from mulsa_drake.parallel import allocator_environ, loaded_allocator, resolve_allocator
 
     if os.environ.get(_REEXEC) or loaded_allocator() is not None:
         return
     try:
-        env = allocator_environ()
+        if resolve_allocator() is None:
+            return
     except ValueError as e:
         print(f"mulsa: error: {e}", file=sys.stderr)
         sys.exit(2)
-    if "LD_PRELOAD" not in env or env["LD_PRELOAD"] == os.environ.get("LD_PRELOAD"):
-        return
-    env[_REEXEC] = "1"
+    env = {**allocator_environ(), _REEXEC: "1"}
     sys.stdout.flush()
     sys.stderr.flush()
     os.execve(sys.executable, [sys.executable, "-m", "mulsa_drake.cli", *sys.argv[1:]], env)

@@ -52,25 +52,25 @@ def resolve_allocator(value: str | None = None) -> Path | None:
     return p.resolve()
 
 
-def loaded_allocator(pid: int | str = "self") -> str | None:
-    """The preloaded malloc library mapped into process ``pid`` (a tcmalloc, jemalloc or
-    mimalloc path), or None: that process runs on glibc's malloc."""
+def loaded_allocator() -> str | None:
+    """The preloaded malloc library mapped into this process (a tcmalloc, jemalloc or
+    mimalloc path), or None: it runs on glibc's malloc."""
     try:
-        maps = Path(f"/proc/{pid}/maps").read_text()
+        maps = Path("/proc/self/maps").read_text()
     except OSError:
         return None
     for line in maps.splitlines():
-        path = line.split(maxsplit=5)[-1] if line.count(" ") >= 5 else ""
-        if any(k in Path(path).name for k in ("tcmalloc", "jemalloc", "mimalloc")):
-            return path
+        fields = line.split(maxsplit=5)  # address perms offset dev inode [path]
+        if len(fields) == 6 and any(k in Path(fields[5]).name for k in ("tcmalloc", "jemalloc", "mimalloc")):
+            return fields[5]
     return None
 
 
-def allocator_environ(env: dict | None = None, value: str | None = None) -> dict:
-    """A copy of ``env`` (default: this process's environment) whose ``LD_PRELOAD`` starts
-    with :func:`resolve_allocator`'s library, for the processes started with it."""
-    out = dict(os.environ if env is None else env)
-    lib = resolve_allocator(value)
+def allocator_environ() -> dict:
+    """A copy of this process's environment whose ``LD_PRELOAD`` starts with
+    :func:`resolve_allocator`'s library, for the processes started with it."""
+    out = dict(os.environ)
+    lib = resolve_allocator()
     if lib is not None:
         rest = [p for p in out.get("LD_PRELOAD", "").split(":") if p and p != str(lib)]
         out["LD_PRELOAD"] = ":".join([str(lib)] + rest)

@@ -864,8 +864,8 @@ def write_report(out: Path, preset: ReproducePreset, report: ReproduceReport) ->
                          f"{tr.get('wall_s') or '-'} | {s['wall_time']:.0f} | {Path(s['eval_dir']).relative_to(out)} |")
     from mulsa_drake.parallel import resolve_allocator
 
-    malloc = resolve_allocator()
-    malloc = malloc.name if malloc is not None else "system"
+    lib = resolve_allocator()
+    malloc = lib.name if lib is not None else "system"
     lines += ["", "Stage wall times (s): " + ", ".join(f"{k} {v:.0f}" for k, v in report.stage_times.items())
               + f"; total {report.wall_time / 60:.1f} min (this invocation; stages resumed from an earlier "
               f"run take ~0 s); worker processes' malloc: {malloc}.", ""]

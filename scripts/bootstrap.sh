@@ -47,7 +47,7 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   echo "$want" > "$stamp"
 fi
 
-# gperftools' tcmalloc for the worker processes (mulsa_drake.parallel; 10-25 % faster here,
+# gperftools' tcmalloc for the worker processes (mulsa_drake.parallel; 9-24 % less CPU here,
 # bit-identical results). Fetched once; without it everything runs on the system malloc.
 if [ ! -f "$venv/lib/mulsa_native/libtcmalloc_minimal.so.4" ]; then
   "$venv/bin/python" scripts/fetch_tcmalloc.py "$venv/lib/mulsa_native" || true

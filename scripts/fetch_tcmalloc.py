@@ -85,7 +85,7 @@ def install(dest: Path) -> Path | None:
                 break
     if deb is None:
         print(f"fetch_tcmalloc: could not fetch {DEB} (apt-get download, {URLS[0]}) with SHA-256 {SHA256}: "
-              "skipped; the library runs on the system malloc, 10-25 % slower", file=sys.stderr)
+              "skipped; the library runs on the system malloc (9-24 % more CPU)", file=sys.stderr)
         return None
     with tarfile.open(fileobj=io.BytesIO(_data_tar(deb))) as tar:
         lib = tar.extractfile(MEMBER).read()
