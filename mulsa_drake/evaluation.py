@@ -30,7 +30,6 @@ import json
 import math
 import os
 import time
-from concurrent.futures import FIRST_COMPLETED, wait
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -39,7 +38,7 @@ import numpy as np
 
 from mulsa_drake.config import Scenario, dump_scenario, load_scenario
 from mulsa_drake.io import write_text_atomic
-from mulsa_drake.parallel import worker_pool
+from mulsa_drake.parallel import JobSource, run_jobs
 
 EVAL_SEED_OFFSET = 100000
 CONTACT_THRESHOLD_N = 1.0
@@ -361,47 +360,87 @@ def plan_evaluation(checkpoint, base: Scenario, conditions: list[str], trials_pe
                           policy_kw={"use_cache": use_cache, "alignment": alignment}, out=outp)
 
 
+class PlanTrials(JobSource):
+    """The trials of several checkpoints' plans as jobs for :func:`mulsa_drake.parallel.run_jobs`
+    (what :func:`evaluate_plans` runs; ``mulsa reproduce`` adds each method's plan as soon as
+    its training is done). The trials are offered plan by plan, in the order the plans were
+    added; a plan's files are written as soon as its last trial is in (``on_report`` is then
+    called with its report). A plan's ``wall_time`` is the time from its first trial's start
+    to its last one's end. Without ``closed``, the source also waits for :meth:`add` and
+    :meth:`close`."""
+
+    def __init__(self, plans: list[EvaluationPlan] = (), *, progress: bool = True,
+                 on_report: Callable[[EvaluationReport], Any] | None = None, desc: str = "trials",
+                 name: str = "evaluate", closed: bool = True):
+        from tqdm import tqdm
+
+        self.name, self.on_report, self.closed = name, on_report, closed
+        self.plans: list[EvaluationPlan] = []
+        self.results: list[list[TrialResult]] = []
+        self.reports: list[EvaluationReport | None] = []
+        self._queue: list[tuple[int, tuple]] = []
+        self._t_start: dict[int, float] = {}
+        self._bar = tqdm(total=0, desc=desc, unit="trial", disable=not progress, dynamic_ncols=True)
+        for plan in plans:
+            self.add(plan)
+
+    def add(self, plan: EvaluationPlan) -> None:
+        """Queues ``plan``'s trials after those added before."""
+        k = len(self.plans)
+        self.plans.append(plan)
+        self.results.append([])
+        self.reports.append(None)
+        self._queue += [(k, job) for job in plan.jobs]
+        self._bar.total += len(plan.jobs)
+        self._bar.refresh()
+
+    def close(self) -> None:
+        """No plan comes after those added."""
+        self.closed = True
+
+    def next_job(self):
+        if not self._queue:
+            return None
+        k, (c, seed, v, r) = self._queue.pop(0)
+        plan = self.plans[k]
+        self._t_start.setdefault(k, time.perf_counter())
+        return _run_one, ((plan.media_scenario_yaml if v or r else plan.scenario_yaml)[c], plan.checkpoint,
+                          plan.policy_kw, seed, str(plan.out), v, r), k
+
+    def on_result(self, k: int, result: dict) -> None:
+        self.results[k].append(TrialResult(**result))
+        self._bar.update(1)
+        ok = sum(r.success for rs in self.results for r in rs)
+        self._bar.set_postfix_str(f"success {ok}/{sum(len(rs) for rs in self.results)}")
+        if len(self.results[k]) == len(self.plans[k].jobs):
+            self.reports[k] = _finish(self.plans[k], self.results[k], time.perf_counter() - self._t_start[k])
+            if self.on_report is not None:
+                self.on_report(self.reports[k])
+
+    @property
+    def finished(self) -> bool:
+        return self.closed and all(r is not None or not p.jobs for r, p in zip(self.reports, self.plans, strict=True))
+
+    def on_finish(self) -> None:
+        self._bar.close()
+
+
 def evaluate_plans(plans: list[EvaluationPlan], *, workers: int | None = None, progress: bool = True,
                    on_report: Callable[[EvaluationReport], Any] | None = None,
                    desc: str = "trials") -> list[EvaluationReport]:
     """Runs the plans' trials in one pool of worker processes and writes each plan's files as
-    soon as its last trial is in (``on_report`` is then called with its report).
+    soon as its last trial is in (:class:`PlanTrials`; ``on_report`` is then called with its
+    report).
 
     The trials are queued plan by plan, so the pool starts once and a worker moves on to the
     next checkpoint while the previous one's last trials finish (no idle core at each
-    checkpoint's end). A plan's ``wall_time`` is the time from the previous plan's completion
-    (or the start) to its own; they add up to the whole run."""
-    jobs = [(k, job) for k, plan in enumerate(plans) for job in plan.jobs]
-    if not jobs:
+    checkpoint's end)."""
+    n = sum(len(p.jobs) for p in plans)
+    if not n:
         return []
-    workers = max(1, min(workers or os.cpu_count() or 1, len(jobs)))
-    results: list[list[TrialResult]] = [[] for _ in plans]
-    reports: list[EvaluationReport | None] = [None] * len(plans)
-    from tqdm import tqdm
-
-    bar = tqdm(total=len(jobs), desc=desc, unit="trial", disable=not progress, dynamic_ncols=True)
-    t_last = time.perf_counter()
-    with worker_pool(workers) as pool:
-        pending = {pool.submit(_run_one, (plans[k].media_scenario_yaml if v or r else plans[k].scenario_yaml)[c],
-                               plans[k].checkpoint, plans[k].policy_kw,
-                               seed, str(plans[k].out), v, r): k
-                   for k, (c, seed, v, r) in jobs}
-        while pending:
-            done, _ = wait(pending, return_when=FIRST_COMPLETED)
-            for f in done:
-                k = pending.pop(f)
-                results[k].append(TrialResult(**f.result()))
-                bar.update(1)
-                ok = sum(r.success for rs in results for r in rs)
-                bar.set_postfix_str(f"success {ok}/{sum(len(rs) for rs in results)}")
-                if len(results[k]) == len(plans[k].jobs):
-                    now = time.perf_counter()
-                    reports[k] = _finish(plans[k], results[k], now - t_last)
-                    t_last = now
-                    if on_report is not None:
-                        on_report(reports[k])
-    bar.close()
-    return reports
+    src = PlanTrials(plans, progress=progress, on_report=on_report, desc=desc)
+    run_jobs([src], max(1, min(workers or os.cpu_count() or 1, n)))
+    return src.reports
 
 
 def _finish(plan: EvaluationPlan, results: list[TrialResult], wall_time: float) -> EvaluationReport:

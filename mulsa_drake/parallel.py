@@ -144,8 +144,102 @@ def init_worker() -> None:
     no_numpy_huge_pages()
     import numpy  # noqa: F401, PLC0415 - load its OpenBLAS before limiting the pools
     import torch  # noqa: PLC0415
+    # torchvision (the models' ResNet-18) pulls in triton, whose bundled LLVM segfaults on load
+    # in a worker that has rendered a camera image already (seen when a worker that collected
+    # demonstrations then trained): load it first, as a worker that evaluates did anyway.
+    import torchvision  # noqa: F401, PLC0415
     from threadpoolctl import threadpool_limits  # noqa: PLC0415
 
     threadpool_limits(limits=1)
     torch.set_num_threads(1)
     logging.getLogger("drake").setLevel(logging.WARNING)
+
+
+class JobSource:
+    """A stream of jobs for :func:`run_jobs`: collection episodes, training runs, trials.
+
+    ``next_job()`` returns a job that can start now, as ``(function, args, tag)`` (the
+    function and its arguments picklable for a spawned worker), or None when there is none
+    yet: every job is running, or what comes next waits on another source or on running
+    jobs' results. ``on_result(tag, result)`` receives each job's return value in the parent.
+    ``finished`` says the source has nothing left to run or wait for; :func:`run_jobs` then sets
+    ``ended`` (what a source that depends on this one waits for) and calls ``on_finish()`` once
+    (the place to check the whole and report it). ``name`` labels its span."""
+
+    name: str = "jobs"
+    ended: bool = False  # set by run_jobs when it has seen the source finished (before on_finish)
+
+    def next_job(self):
+        raise NotImplementedError
+
+    def on_result(self, tag, result) -> None:
+        raise NotImplementedError
+
+    @property
+    def finished(self) -> bool:
+        raise NotImplementedError
+
+    def on_finish(self) -> None:
+        pass
+
+
+def run_jobs(sources: list[JobSource], workers: int) -> dict[str, tuple[float, float]]:
+    """Runs the ``sources``' jobs in one :func:`worker_pool` of ``workers`` processes, at most
+    ``workers`` at a time. Whenever a worker is free it takes the next job of the first source,
+    in the given order, that has one ready: later sources fill the cores an earlier one leaves
+    idle while it waits on its last jobs (or on the source it depends on), so a study's stages
+    overlap instead of waiting at each stage's end.
+
+    Returns each source's span, (first job started, finished) in s from the call (a source with
+    no jobs: the moment it was found finished). A job's exception propagates after the running
+    jobs end; a source that waits on nothing and offers nothing is a bug and raises
+    RuntimeError."""
+    import time
+    from concurrent.futures import FIRST_COMPLETED, wait
+
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    t0 = time.perf_counter()
+    started: dict[int, float] = {}
+    spans: dict[str, tuple[float, float]] = {}
+    ended: set[int] = set()
+
+    def close_finished() -> None:
+        for i, s in enumerate(sources):
+            if i not in ended and s.finished:
+                ended.add(i)
+                s.ended = True
+                now = time.perf_counter() - t0
+                spans[s.name] = (round(started.get(i, now), 1), round(now, 1))
+                s.on_finish()
+
+    close_finished()
+    if len(ended) == len(sources):
+        return spans
+    inflight: dict = {}
+    with worker_pool(workers) as pool:
+        while True:
+            while len(inflight) < workers:
+                for i, s in enumerate(sources):
+                    if i in ended:
+                        continue
+                    job = s.next_job()
+                    if job is not None:
+                        fn, args, tag = job
+                        started.setdefault(i, time.perf_counter() - t0)
+                        inflight[pool.submit(fn, *args)] = (i, tag)
+                        break
+                else:
+                    break
+            close_finished()
+            if not inflight:
+                if len(ended) == len(sources):
+                    break
+                waiting = [s.name for i, s in enumerate(sources) if i not in ended]
+                raise RuntimeError(f"no job can start and none is running, but {waiting} are not finished")
+            done, _ = wait(list(inflight), return_when=FIRST_COMPLETED)
+            for f in done:
+                i, tag = inflight.pop(f)
+                sources[i].on_result(tag, f.result())
+            close_finished()
+    return spans

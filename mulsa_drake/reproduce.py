@@ -36,6 +36,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -46,6 +47,7 @@ import numpy as np
 from mulsa_drake import geometry as g
 from mulsa_drake.config import PLACEMENT_JITTER_MAX, ConfigError, PlantParams, Scenario
 from mulsa_drake.io import write_bytes_atomic, write_text_atomic
+from mulsa_drake.parallel import JobSource, run_jobs
 
 TASKS = ("packing", "pouring")
 
@@ -252,7 +254,8 @@ class ReproduceReport:
     preset: str
     results: list = field(default_factory=list)  # MethodResult
     findings: list = field(default_factory=list)  # (text, holds: bool | None, evidence)
-    stage_times: dict = field(default_factory=dict)
+    stage_times: dict = field(default_factory=dict)  # stage -> s from its first job's start to its end
+    stage_spans: dict = field(default_factory=dict)  # stage -> (start, end), s from the study's start
     wall_time: float = 0.0
     report_path: str = ""
 
@@ -354,19 +357,23 @@ def demo_scenario(task: str, base: Scenario | None, preset: ReproducePreset) -> 
 
 
 # ------------------------------------------------------------------ stages
-def collect_stage(task: str, out: Path, preset: ReproducePreset, base: Scenario | None, workers, progress,
-                  log) -> Path:
-    from mulsa_drake.data.collect import collect
+def collection_source(task: str, out: Path, preset: ReproducePreset, base: Scenario | None, progress, log):
+    """The task's demonstrations (``data/<task>``) as a job source, logging when they are in."""
+    from mulsa_drake.data.collect import Collection
 
     path = out / "data" / task
     n = preset.pouring_demos if task == "pouring" else preset.packing_demos_per_base
     conds = _conditions(task)
     per_cond = n if task != "pouring" else max(1, math.ceil(n / len(conds)))
-    rep = collect(demo_scenario(task, base, preset), conds, per_cond, path, workers=workers, progress=progress,
-                  keep_failed=preset.keep_failed)
-    log(f"[{task}] demonstrations: {sum(rep.successes.values())} in {path} "
-        f"({rep.new_episodes} new, expert success {rep.success_rate:.2f}, {rep.wall_time:.0f} s)")
-    return path
+
+    def done(rep) -> None:
+        log(f"[{task}] demonstrations: {sum(rep.successes.values())} in {path} "
+            f"({rep.new_episodes} new, expert success {rep.success_rate:.2f}, {rep.wall_time:.0f} s)")
+
+    src = Collection(demo_scenario(task, base, preset), conds, per_cond, path, progress=progress,
+                     keep_failed=preset.keep_failed, name=f"{task}.collect", on_done=done)
+    src.path = path
+    return src
 
 
 def _train_config(method: str, task: str, preset: ReproducePreset, progress: bool, k: int = 0):
@@ -437,97 +444,158 @@ def longest_first(methods: list[str]) -> list[str]:
     return sorted(methods, key=lambda m: -len(METHODS[m][1]))
 
 
-def train_all(task: str, methods: list[str], data: Path, out: Path, preset: ReproducePreset, workers, progress,
-              log) -> dict[str, list[dict]]:
-    """Trains every method, ``preset.train_seeds`` runs each (method -> one dict per seed);
-    with ``workers`` > 1 several at once in spawned processes of one torch thread each (small
-    models use a core better that way than with more threads), longest first
-    (:func:`longest_first`)."""
-    import os
+class TrainingRuns(JobSource):
+    """Every method's training runs of one task (``preset.train_seeds`` each) as jobs, offered
+    longest first (:func:`longest_first`) once ``collection`` has ended; each runs in a worker
+    of one torch thread (small models use a core better that way than with more threads).
+    Runs that finished earlier are read back, not re-run. ``done``: (method, seed index) ->
+    the run's summary (best epoch and metric, epochs, wall s, run folder, train seed)."""
 
-    jobs = [(m, k) for m in longest_first(methods) for k in range(preset.train_seeds)]
-    workers = min(workers or os.cpu_count() or 1, len(jobs))
-    if workers <= 1:
-        cache: dict = {}
-        done = {j: train_stage(task, j[0], data, out, preset, progress, log, cache, j[1]) for j in jobs}
-        return {m: [done[(m, k)] for k in range(preset.train_seeds)] for m in methods}
-    from concurrent.futures import as_completed
+    def __init__(self, task: str, methods: list[str], collection, out: Path, preset: ReproducePreset, progress,
+                 log):
+        from tqdm import tqdm
 
-    from tqdm import tqdm
+        self.name, self.task, self.collection, self.out, self.preset, self.log = \
+            f"{task}.train", task, collection, out, preset, log
+        self.jobs = [(m, k) for m in longest_first(methods) for k in range(preset.train_seeds)]
+        self.done: dict[tuple[str, int], dict] = {}
+        self._queue: list | None = None
+        self._inflight = 0
+        self._bar = tqdm(total=len(self.jobs), desc=f"training ({task})", unit="run", disable=not progress,
+                         dynamic_ncols=True)
 
-    done = {}
-    bar = tqdm(total=len(jobs), desc=f"training ({task})", unit="run", disable=not progress, dynamic_ncols=True)
-    from mulsa_drake.parallel import worker_pool
-
-    with worker_pool(workers) as pool:
-        futs = {pool.submit(_train_worker, task, m, str(data), str(out), preset, k): (m, k) for m, k in jobs}
-        for f in as_completed(futs):
-            m, k = futs[f]
-            done[(m, k)] = r = f.result()
-            log(f"[{task}] {LABELS[m]}{_seed_label(preset, k)}: " + ("trained earlier" if r["wall_s"] is None else
-                f"trained {r['epochs']} epochs in {r['wall_s']:.0f} s") +
-                f", best accuracy {r['best_metric']:.3f} (epoch {r['best_epoch']})")
-            bar.update(1)
-    bar.close()
-    return {m: [done[(m, k)] for k in range(preset.train_seeds)] for m in methods}
-
-
-def evaluate_all(task: str, methods: list[str], out: Path, preset: ReproducePreset, base: Scenario | None,
-                 workers, progress, log, trained: dict[str, list[dict]] | None = None) -> dict[str, MethodResult]:
-    """Evaluates every training run's best checkpoint (``preset.train_seeds`` per method, each
-    on the same trial seeds; those evaluated earlier are read back), all in one pool of
-    workers (:func:`mulsa_drake.evaluation.evaluate_plans`). A method's result pools its
-    seeds' trials, each marked with its ``train_seed``; ``trained`` (from :func:`train_all`)
-    fills in the training side."""
-    from mulsa_drake.evaluation import evaluate_plans, plan_evaluation
-
-    conds = _conditions(task)
-    n = preset.pouring_trials_per_mass if task == "pouring" else preset.packing_trials_per_base
-    jobs = [(m, k) for m in methods for k in range(preset.train_seeds)]
-    out_of = {j: out / "eval" / task / seed_key(*j) for j in jobs}
-    train_of = {(m, k): (trained or {}).get(m, [{}] * preset.train_seeds)[k] for m, k in jobs}
-    per_seed: dict[tuple[str, int], tuple[list, str, float]] = {}  # trials, eval dir, wall s
-    plans = {}
-    for j in jobs:
-        m, k = j
-        name = LABELS[m] + _seed_label(preset, k)
-        done = out_of[j] / "trials.json"
-        if done.is_file():
-            stored = json.loads(done.read_text())
-            trials = stored.get("trials", [])
-            if len(trials) == n * len(conds) and {t["condition"] for t in trials} == set(conds):
-                log(f"[{task}] {name}: evaluated earlier")
-                per_seed[j] = (trials, str(out_of[j]), stored.get("wall_time", 0.0))
+    def _start(self) -> None:
+        self._queue = []
+        for m, k in self.jobs:
+            run = self.out / "runs" / self.task / seed_key(m, k)
+            st = _finished(run, _train_config(m, self.task, self.preset, False, k).epochs)
+            if st is None:
+                self._queue.append((m, k))
                 continue
-        media = m == "mulsa_vat" and k == 0
-        align = {"packing": preset.packing_alignment, "pouring": preset.pouring_alignment}.get(task, "auto")
-        plans[j] = plan_evaluation(out / "runs" / task / seed_key(m, k), _eval_scenario(task, base, preset), conds, n,
-                                   out_of[j], videos=preset.videos if media else 0,
-                                   replays=preset.replays if media else 0, alignment=align)
-    by_out = {str(p.out): j for j, p in plans.items()}
+            self.done[(m, k)] = {"best_epoch": st.get("best_epoch"), "best_metric": st.get("best_metric"),
+                                 "epochs": st.get("epoch"), "wall_s": None, "run": str(run),
+                                 "train_seed": train_seed(self.preset, k)}
+            self.log(f"[{self.task}] {LABELS[m]}{_seed_label(self.preset, k)}: trained earlier "
+                     f"(best epoch {st.get('best_epoch')})")
+            self._bar.update(1)
 
-    def reported(rep):
-        j = by_out[rep.out]
-        name = LABELS[j[0]] + _seed_label(preset, j[1])
-        log(f"[{task}] {name}: {sum(r.success for r in rep.trials)}/{len(rep.trials)} successful trials "
-            f"(done {rep.wall_time:.0f} s after the previous method)")
-        per_seed[j] = ([dataclasses.asdict(r) for r in rep.trials], rep.out, rep.wall_time)
+    def next_job(self):
+        if not self.collection.ended:
+            return None
+        if self._queue is None:
+            self._start()
+        if not self._queue:
+            return None
+        m, k = self._queue.pop(0)
+        self._inflight += 1
+        return _train_worker, (self.task, m, str(self.collection.path), str(self.out), self.preset, k), (m, k)
 
-    evaluate_plans(list(plans.values()), workers=workers, progress=progress, on_report=reported,
-                   desc=f"trials ({task})")
-    results = {}
-    for m in methods:
-        seeds = []
-        for k in range(preset.train_seeds):
-            trials, eval_dir, wall = per_seed[(m, k)]
-            tr = train_of[(m, k)]
-            seed = train_seed(preset, k)
-            seeds.append({"train_seed": seed, "train": tr, "eval_dir": eval_dir, "wall_time": wall,
-                          "trials": [{**t, "train_seed": seed} for t in trials]})
-        results[m] = MethodResult(task, m, [t for s in seeds for t in s.pop("trials")], train=seeds[0]["train"],
-                                  eval_dir=seeds[0]["eval_dir"], wall_time=sum(s["wall_time"] for s in seeds),
-                                  seeds=seeds)
-    return results
+    def on_result(self, job, r: dict) -> None:
+        m, k = job
+        self._inflight -= 1
+        self.done[job] = r
+        self.log(f"[{self.task}] {LABELS[m]}{_seed_label(self.preset, k)}: " +
+                 ("trained earlier" if r["wall_s"] is None else f"trained {r['epochs']} epochs in {r['wall_s']:.0f} s")
+                 + f", best accuracy {r['best_metric']:.3f} (epoch {r['best_epoch']})")
+        self._bar.update(1)
+
+    @property
+    def finished(self) -> bool:
+        return self._queue is not None and not self._queue and not self._inflight
+
+    def on_finish(self) -> None:
+        self._bar.close()
+
+
+class Evaluations(JobSource):
+    """Every training run's closed-loop trials of one task as jobs: each run's best checkpoint
+    is planned (:func:`mulsa_drake.evaluation.plan_evaluation`) as soon as ``training`` has it,
+    every run on the same trial seeds, and its trials join one queue
+    (:class:`mulsa_drake.evaluation.PlanTrials`). Evaluations that finished earlier are read
+    back. :meth:`results` pools each method's seeds' trials, each marked with its
+    ``train_seed``, with the training side from ``training``."""
+
+    def __init__(self, task: str, methods: list[str], training: TrainingRuns, out: Path, preset: ReproducePreset,
+                 base: Scenario | None, progress, log):
+        from mulsa_drake.evaluation import PlanTrials
+
+        self.name, self.task, self.methods, self.training, self.out, self.preset, self.base, self.log = \
+            f"{task}.evaluate", task, methods, training, out, preset, base, log
+        self.conds = _conditions(task)
+        self.n = preset.pouring_trials_per_mass if task == "pouring" else preset.packing_trials_per_base
+        self.jobs = [(m, k) for m in methods for k in range(preset.train_seeds)]
+        self.out_of = {j: out / "eval" / task / seed_key(*j) for j in self.jobs}
+        self.per_seed: dict[tuple[str, int], tuple[list, str, float]] = {}  # trials, eval dir, wall s
+        self._planned: set = set()
+        for j in self.jobs:
+            done = self.out_of[j] / "trials.json"
+            if done.is_file():
+                stored = json.loads(done.read_text())
+                trials = stored.get("trials", [])
+                if len(trials) == self.n * len(self.conds) and {t["condition"] for t in trials} == set(self.conds):
+                    log(f"[{task}] {self._name(j)}: evaluated earlier")
+                    self.per_seed[j] = (trials, str(self.out_of[j]), stored.get("wall_time", 0.0))
+                    self._planned.add(j)
+        self._by_out: dict[str, tuple[str, int]] = {}
+        self.trials = PlanTrials(progress=progress, on_report=self._reported, desc=f"trials ({task})",
+                                 closed=False)
+
+    def _name(self, j) -> str:
+        return LABELS[j[0]] + _seed_label(self.preset, j[1])
+
+    def _plan_trained(self) -> None:
+        from mulsa_drake.evaluation import plan_evaluation
+
+        for j in self.jobs:
+            if j in self._planned or j not in self.training.done:
+                continue
+            m, k = j
+            media = m == "mulsa_vat" and k == 0
+            align = {"packing": self.preset.packing_alignment, "pouring": self.preset.pouring_alignment}.get(
+                self.task, "auto")
+            plan = plan_evaluation(self.out / "runs" / self.task / seed_key(m, k),
+                                   _eval_scenario(self.task, self.base, self.preset), self.conds, self.n,
+                                   self.out_of[j], videos=self.preset.videos if media else 0,
+                                   replays=self.preset.replays if media else 0, alignment=align)
+            self._by_out[str(plan.out)] = j
+            self.trials.add(plan)
+            self._planned.add(j)
+        if len(self._planned) == len(self.jobs):
+            self.trials.close()
+
+    def _reported(self, rep) -> None:
+        j = self._by_out[rep.out]
+        self.log(f"[{self.task}] {self._name(j)}: {sum(r.success for r in rep.trials)}/{len(rep.trials)} "
+                 f"successful trials (in {rep.wall_time:.0f} s)")
+        self.per_seed[j] = ([dataclasses.asdict(r) for r in rep.trials], rep.out, rep.wall_time)
+
+    def next_job(self):
+        self._plan_trained()
+        return self.trials.next_job()
+
+    def on_result(self, tag, result) -> None:
+        self.trials.on_result(tag, result)
+
+    @property
+    def finished(self) -> bool:
+        return len(self.per_seed) == len(self.jobs)
+
+    def on_finish(self) -> None:
+        self.trials.on_finish()
+
+    def results(self) -> dict[str, MethodResult]:
+        results = {}
+        for m in self.methods:
+            seeds = []
+            for k in range(self.preset.train_seeds):
+                trials, eval_dir, wall = self.per_seed[(m, k)]
+                seed = train_seed(self.preset, k)
+                seeds.append({"train_seed": seed, "train": self.training.done.get((m, k), {}), "eval_dir": eval_dir,
+                              "wall_time": wall, "trials": [{**t, "train_seed": seed} for t in trials]})
+            results[m] = MethodResult(self.task, m, [t for s in seeds for t in s.pop("trials")],
+                                      train=seeds[0]["train"], eval_dir=seeds[0]["eval_dir"],
+                                      wall_time=sum(s["wall_time"] for s in seeds), seeds=seeds)
+        return results
 
 
 # ------------------------------------------------------------------ the study
@@ -554,18 +622,22 @@ def reproduce(task: str | list[str] = "all", preset: str | ReproducePreset = "qu
         groups.append(t)
         if t == "packing" and pr.real_objects:
             groups.append("real_objects")
+    # One pool runs every stage of every task: a stage's jobs go first, and the next stages'
+    # ready jobs (the next task's demonstrations, the trials of a method already trained) fill
+    # the cores it leaves idle while it waits on its last jobs.
+    sources, evaluations = [], []
     for grp in groups:
-        t0 = time.perf_counter()
-        data = collect_stage(grp, outp, pr, base, workers, progress, log)
-        report.stage_times[f"{grp}.collect"] = round(time.perf_counter() - t0, 1)
-        t0 = time.perf_counter()
         rows = methods_for("pouring" if grp == "pouring" else grp, methods)
-        trained = train_all(grp, rows, data, outp, pr, workers, progress, log)
-        report.stage_times[f"{grp}.train"] = round(time.perf_counter() - t0, 1)
-        t0 = time.perf_counter()
-        evaluated = evaluate_all(grp, rows, outp, pr, base, workers, progress, log, trained)
-        report.results += [evaluated[m] for m in rows]
-        report.stage_times[f"{grp}.evaluate"] = round(time.perf_counter() - t0, 1)
+        coll = collection_source(grp, outp, pr, base, progress, log)
+        training = TrainingRuns(grp, rows, coll, outp, pr, progress, log)
+        evaluations.append(Evaluations(grp, rows, training, outp, pr, base, progress, log))
+        sources += [coll, training, evaluations[-1]]
+    spans = run_jobs(sources, workers or os.cpu_count() or 1)
+    report.stage_spans = {k: spans[k] for k in (s.name for s in sources)}
+    report.stage_times = {k: round(b - a, 1) for k, (a, b) in report.stage_spans.items()}
+    for ev in evaluations:
+        evaluated = ev.results()
+        report.results += [evaluated[m] for m in ev.methods]
     report.wall_time = time.perf_counter() - t_all
     report.findings = check_findings(report.results)
     report.report_path = str(write_report(outp, pr, report))
@@ -850,9 +922,10 @@ def write_report(out: Path, preset: ReproducePreset, report: ReproduceReport) ->
                 dst = figs / f"fig5_{r.task}.png"
                 shutil.copyfile(fig5, dst)
                 lines.append(f"![Fig. 5 {r.task}](figures/{dst.name})")
-    lines += ["", "## Runs", "", "Training runs several methods at once and evaluation queues every method's "
-              "trials in one pool, so a method's eval s is the time from the previous method's last trial "
-              "to its own (they add up to the stage).", "",
+    lines += ["", "## Runs", "", "One pool of worker processes runs every stage: several methods train at once, "
+              "a method's trials start as soon as its training is done, and the next stage's jobs fill the "
+              "cores a stage leaves idle at its end. A method's train s is its run's own time; its eval s is "
+              "the time from its first trial's start to its last one's end (methods' trials overlap).", "",
               "| task | method | train: best acc (epoch) | train s | eval s | eval folder |",
               "|---|---|---|---|---|---|"]
     for r in report.results:
@@ -866,11 +939,13 @@ def write_report(out: Path, preset: ReproducePreset, report: ReproduceReport) ->
 
     lib = resolve_allocator()
     malloc = lib.name if lib is not None else "system"
-    lines += ["", "Stage wall times (s): " + ", ".join(f"{k} {v:.0f}" for k, v in report.stage_times.items())
-              + f"; total {report.wall_time / 60:.1f} min (this invocation; stages resumed from an earlier "
-              f"run take ~0 s); worker processes' malloc: {malloc}.", ""]
+    spans = ", ".join(f"{k} {a:.0f}-{b:.0f}" for k, (a, b) in report.stage_spans.items())
+    lines += ["", f"Stages, s from the start (first job's start - end; they overlap): {spans}; "
+              f"total {report.wall_time / 60:.1f} min (this invocation; stages resumed from an earlier run take "
+              f"~0 s); worker processes' malloc: {malloc}.", ""]
     path = write_text_atomic(out / "report.md", "\n".join(lines))
     summary = {"preset": preset.to_dict(), "wall_time_s": report.wall_time, "stage_times_s": report.stage_times,
+               "stage_spans_s": report.stage_spans,
                "worker_malloc": malloc,
                "findings": [{"finding": t, "holds": h, "evidence": e} for t, h, e in report.findings],
                "results": [dataclasses.asdict(r) for r in report.results]}

@@ -3,7 +3,7 @@
 import multiprocessing as mp
 from concurrent.futures import ProcessPoolExecutor
 
-from mulsa_drake.parallel import init_worker
+from mulsa_drake.parallel import JobSource, init_worker
 
 
 def _pools() -> tuple[list[tuple[str, int]], int]:
@@ -139,3 +139,95 @@ def test_the_command_line_restarts_on_tcmalloc():
     assert info["malloc"] == info["worker_malloc"] == "system"
     bad = mulsa_env(MULSA_MALLOC="jemalloc")
     assert bad.returncode == 2 and "MULSA_MALLOC='jemalloc'" in bad.stderr and "allowed" in bad.stderr
+
+
+# ------------------------------------------------------------------ one pool for every stage
+def _nap(seconds: float) -> float:
+    import time
+
+    time.sleep(seconds)
+    return seconds
+
+
+class _Naps(JobSource):
+    """A JobSource of sleeps, offered in order; ``after``: waits until that source has ended."""
+
+    def __init__(self, name, naps, log, after=None):
+        self.name, self.naps, self.log, self.after = name, list(naps), log, after
+        self.running, self.results, self.finished_calls = 0, [], 0
+
+    def next_job(self):
+        if (self.after is not None and not self.after.ended) or not self.naps:
+            return None
+        self.running += 1
+        tag = f"{self.name}{len(self.results) + self.running - 1}"
+        self.log.append(tag)
+        return _nap, (self.naps.pop(0),), tag
+
+    def on_result(self, tag, result):
+        self.running -= 1
+        self.results.append((tag, result))
+
+    @property
+    def finished(self):
+        return not self.naps and not self.running and (self.after is None or self.after.ended)
+
+    def on_finish(self):
+        self.finished_calls += 1
+
+
+def test_one_pool_fills_the_cores_a_stage_leaves_idle():
+    """run_jobs takes each next job from the first source with one ready: while A waits on its
+    long last job, C (independent) runs; B waits until A has ended. Spans are reported."""
+    from mulsa_drake.parallel import run_jobs
+
+    order = []
+    a = _Naps("a", [0.1, 2.5, 0.1], order)
+    b = _Naps("b", [0.1], order, after=a)
+    c = _Naps("c", [0.1, 0.1], order)
+    spans = run_jobs([a, b, c], workers=2)
+    assert order == ["a0", "a1", "a2", "c0", "c1", "b0"], order
+    assert [s.finished_calls for s in (a, b, c)] == [1, 1, 1]
+    assert sorted(r for _, r in a.results) == [0.1, 0.1, 2.5]
+    assert spans["c"][1] <= spans["a"][1] <= spans["b"][0] < spans["b"][1]  # c inside a's tail, b after a
+
+
+def test_run_jobs_refuses_a_source_that_can_never_start():
+    import pytest
+
+    from mulsa_drake.parallel import run_jobs
+
+    never = _Naps("never", [0.1], [], after=_Naps("upstream", [0.1], []))  # upstream is not in the list
+    with pytest.raises(RuntimeError, match=r"no job can start and none is running, but \['never'\]"):
+        run_jobs([never], workers=1)
+    with pytest.raises(ValueError, match="workers must be >= 1, got 0"):
+        run_jobs([], workers=0)
+
+
+def _import_torchvision() -> str:
+    import torchvision
+
+    return torchvision.__version__
+
+
+def test_a_worker_that_rendered_can_load_the_models(tmp_path):
+    """One pool runs demonstrations, then training, in the same processes: loading torchvision
+    (and triton's LLVM) after a camera image was rendered segfaulted until init_worker loaded it
+    first."""
+    import sys
+
+    sys.path.insert(0, __file__.rsplit("/", 1)[0])
+    from test_data import small_scenario
+
+    from mulsa_drake.config import dump_scenario
+    from mulsa_drake.data.collect import _run_one, scenario_for
+    from mulsa_drake.data.store import Dataset
+    from mulsa_drake.parallel import worker_pool
+
+    sc = small_scenario(time_limit=0.5)
+    Dataset.create_or_open(tmp_path / "ds", "packing", {})
+    with worker_pool(1) as pool:
+        r = pool.submit(_run_one, dump_scenario(scenario_for(sc, "hard_slanted")), 0, str(tmp_path / "ds"),
+                        True).result()
+        assert r["sim_time"] > 0.4
+        assert pool.submit(_import_torchvision).result()

@@ -20,14 +20,13 @@ from __future__ import annotations
 import copy
 import os
 import time
-from concurrent.futures import FIRST_COMPLETED, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from mulsa_drake.config import Scenario, dump_scenario, load_scenario
 from mulsa_drake.data.recorder import condition_of, episode_id
 from mulsa_drake.data.store import Dataset, DatasetError
-from mulsa_drake.parallel import worker_pool
+from mulsa_drake.parallel import JobSource, run_jobs
 
 
 @dataclass
@@ -106,96 +105,135 @@ def _run_one(scenario_yaml: str, seed: int, out: str, keep_failed: bool, driver:
 
 
 # ------------------------------------------------------------------ parent side
+class Collection(JobSource):
+    """One collection's episodes as jobs for :func:`mulsa_drake.parallel.run_jobs` (what
+    :func:`collect` runs; ``mulsa reproduce`` runs it in one pool with the study's other
+    stages). The arguments are :func:`collect`'s; bad ones raise ValueError here, before any
+    work. Per condition it tries seeds ``seed_offset``, ``seed_offset + 1``, ... in order,
+    skipping those the dataset holds, until the condition has its demonstrations (counting
+    those running) or ``max_attempts_factor`` times as many attempts; a failure's seed is
+    replaced by the next one. :meth:`report` gives the :class:`CollectionReport` and raises
+    :class:`DatasetError` if a condition came out short."""
+
+    def __init__(self, base: Scenario, conditions: list[str], demos_per_condition: int, out: str | Path, *,
+                 keep_failed: bool = False, max_attempts_factor: int = 3, progress: bool = True,
+                 seed_offset: int = 0, driver: str | Path | None = None, name: str = "collect",
+                 on_done=None):
+        if driver is not None:
+            if base.task != "packing":
+                raise ValueError(f"expert-labelled rollouts (driver=) exist for packing, not {base.task!r}: "
+                                 "the pouring expert's reaction lag and vision noise do not make a labeller")
+            from mulsa_drake.geometry import PRINTED_BASES
+
+            bad = [c for c in conditions if c not in PRINTED_BASES]
+            if bad:
+                raise ValueError(f"expert-labelled rollouts (driver=) exist for the printed bases "
+                                 f"{', '.join(PRINTED_BASES)}, not {bad[0]!r}")
+            from mulsa_drake.learning.checkpoint import read_meta
+            from mulsa_drake.policy_system import resolve_checkpoint_path
+
+            driver = resolve_checkpoint_path(driver)
+            task = (read_meta(driver).get("model_config") or {}).get("task")  # refuses a missing one
+            if task != base.task:
+                raise ValueError(f"driver checkpoint {driver!r} is a {task!r} policy, not {base.task!r}")
+            keep_failed = True
+        if demos_per_condition < 1:
+            raise ValueError(f"the number of demonstrations must be >= 1, got {demos_per_condition}")
+        if not conditions:
+            raise ValueError("no conditions to collect")
+        self.name, self.on_done = name, on_done
+        self.conditions, self.n, self.max_attempts = list(conditions), demos_per_condition, \
+            max_attempts_factor * demos_per_condition
+        self.factor, self.keep_failed, self.driver = max_attempts_factor, keep_failed, driver
+        self.scenarios = {c: scenario_for(base, c) for c in conditions}  # validates before writing anything
+        self.ds = Dataset.create_or_open(out, base.task, {"created_by": "mulsa collect"})
+        self.yaml_of = {c: dump_scenario(sc) for c, sc in self.scenarios.items()}
+        self.next_seed = {c: seed_offset for c in conditions}
+        self.attempts = {c: 0 for c in conditions}
+        self.inflight = {c: 0 for c in conditions}
+        self.ok = {c: 0 for c in conditions}
+        self.bad = {c: 0 for c in conditions}
+        self._report = CollectionReport(out=str(out), keep_failed=keep_failed)
+        self._t0 = time.perf_counter()
+        self._bar = _progress(demos_per_condition * len(conditions), progress)
+
+    def _wants(self, c: str) -> bool:
+        return self.ok[c] + self.inflight[c] < self.n and self.attempts[c] < self.max_attempts
+
+    def _advance(self, c: str) -> bool:
+        """Skips the seeds of condition ``c`` next in line that the dataset holds (done by an
+        earlier, perhaps interrupted, run); True when ``c`` wants another episode run."""
+        while self._wants(c):
+            eid = episode_id(self.scenarios[c], self.next_seed[c])
+            stored = self.ds.stored_success(eid)
+            if stored is None:
+                return True
+            self.next_seed[c] += 1
+            self.attempts[c] += 1
+            self._report.skipped += 1
+            if stored or (self.keep_failed and (self.ds.root / "episodes" / eid).is_dir()):
+                self.ok[c] += 1
+                self._bar.update(1)
+            if not stored:
+                self.bad[c] += 1
+        return False
+
+    def next_job(self):
+        for c in self.conditions:
+            if self._advance(c):
+                seed = self.next_seed[c]
+                self.next_seed[c] += 1
+                self.attempts[c] += 1
+                self.inflight[c] += 1
+                return _run_one, (self.yaml_of[c], seed, str(self.ds.root), self.keep_failed, self.driver), c
+        return None
+
+    def on_result(self, c: str, r: dict) -> None:
+        self.inflight[c] -= 1
+        self._report.new_episodes += 1
+        self._report.sim_time += r["sim_time"]
+        if r["success"] or self.keep_failed:
+            self.ok[c] += 1
+            self._bar.update(1)
+        if not r["success"]:
+            self.bad[c] += 1
+            self._report.failed_ids.append(f"{r['id']} ({r['reason']})")
+        n_ok, n_bad = sum(self.ok.values()), sum(self.bad.values())
+        self._bar.set_postfix_str(f"success {n_ok}/{n_ok + n_bad}")
+
+    @property
+    def finished(self) -> bool:
+        return not any(self.inflight.values()) and not any([self._advance(c) for c in self.conditions])
+
+    def on_finish(self) -> None:
+        self._bar.close()
+        self._report.successes, self._report.failures = dict(self.ok), dict(self.bad)
+        self._report.wall_time = time.perf_counter() - self._t0
+        if self.on_done is not None:
+            self.on_done(self.report())
+
+    def report(self) -> CollectionReport:
+        """What the collection did; raises DatasetError if a condition is short."""
+        short = {c: self.n - self.ok[c] for c in self.conditions if self.ok[c] < self.n}
+        if short:
+            raise DatasetError(f"the expert could not produce enough successful demonstrations within "
+                               f"{self.factor}x attempts: missing {short}")
+        return self._report
+
+
 def collect(base: Scenario, conditions: list[str], demos_per_condition: int, out: str | Path, *,
             workers: int | None = None, keep_failed: bool = False, max_attempts_factor: int = 3,
             progress: bool = True, seed_offset: int = 0, driver: str | Path | None = None) -> CollectionReport:
     """Collects ``demos_per_condition`` successful expert demonstrations per condition
     (``driver``: that many expert-labelled rollouts of a checkpoint, see the module doc)."""
-    if driver is not None:
-        if base.task != "packing":
-            raise ValueError(f"expert-labelled rollouts (driver=) exist for packing, not {base.task!r}: "
-                             "the pouring expert's reaction lag and vision noise do not make a labeller")
-        from mulsa_drake.geometry import PRINTED_BASES
-
-        bad = [c for c in conditions if c not in PRINTED_BASES]
-        if bad:
-            raise ValueError(f"expert-labelled rollouts (driver=) exist for the printed bases "
-                             f"{', '.join(PRINTED_BASES)}, not {bad[0]!r}")
-        from mulsa_drake.learning.checkpoint import read_meta
-        from mulsa_drake.policy_system import resolve_checkpoint_path
-
-        driver = resolve_checkpoint_path(driver)
-        task = (read_meta(driver).get("model_config") or {}).get("task")  # refuses a missing one
-        if task != base.task:
-            raise ValueError(f"driver checkpoint {driver!r} is a {task!r} policy, not {base.task!r}")
-        keep_failed = True
-    if demos_per_condition < 1:
-        raise ValueError(f"the number of demonstrations must be >= 1, got {demos_per_condition}")
-    if not conditions:
-        raise ValueError("no conditions to collect")
-    scenarios = {c: scenario_for(base, c) for c in conditions}  # validates before writing anything
-    ds = Dataset.create_or_open(out, base.task, {"created_by": "mulsa collect"})
     workers = workers or os.cpu_count() or 1
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
-    report = CollectionReport(out=str(out), keep_failed=keep_failed)
-    yaml_of = {c: dump_scenario(sc) for c, sc in scenarios.items()}
-    next_seed = {c: seed_offset for c in conditions}
-    attempts = {c: 0 for c in conditions}
-    ok = {c: 0 for c in conditions}
-    bad = {c: 0 for c in conditions}
-
-    t0 = time.perf_counter()
-    pending: dict = {}
-    bar = _progress(sum(demos_per_condition for _ in conditions), progress)
-
-    def schedule(pool) -> None:
-        for c in conditions:
-            inflight = sum(1 for cc in pending.values() if cc == c)
-            while ok[c] + inflight < demos_per_condition and attempts[c] < max_attempts_factor * demos_per_condition:
-                seed = next_seed[c]
-                next_seed[c] += 1
-                attempts[c] += 1
-                eid = episode_id(scenarios[c], seed)
-                stored = ds.stored_success(eid)
-                if stored is not None:  # done by an earlier (perhaps interrupted) run
-                    report.skipped += 1
-                    if stored or (keep_failed and (ds.root / "episodes" / eid).is_dir()):
-                        ok[c] += 1
-                        bar.update(1)
-                    if not stored:
-                        bad[c] += 1
-                    continue
-                fut = pool.submit(_run_one, yaml_of[c], seed, str(ds.root), keep_failed, driver)
-                pending[fut] = c
-                inflight += 1
-
-    with worker_pool(workers) as pool:
-        schedule(pool)
-        while pending:
-            done, _ = wait(list(pending), return_when=FIRST_COMPLETED)
-            for fut in done:
-                c = pending.pop(fut)
-                r = fut.result()
-                report.new_episodes += 1
-                report.sim_time += r["sim_time"]
-                if r["success"] or keep_failed:
-                    ok[c] += 1
-                    bar.update(1)
-                if not r["success"]:
-                    bad[c] += 1
-                    report.failed_ids.append(f"{r['id']} ({r['reason']})")
-                n_ok, n_bad = sum(ok.values()), sum(bad.values())
-                bar.set_postfix_str(f"success {n_ok}/{n_ok + n_bad}")
-            schedule(pool)
-    bar.close()
-    report.successes, report.failures = dict(ok), dict(bad)
-    report.wall_time = time.perf_counter() - t0
-    short = {c: demos_per_condition - ok[c] for c in conditions if ok[c] < demos_per_condition}
-    if short:
-        raise DatasetError(f"the expert could not produce enough successful demonstrations within "
-                           f"{max_attempts_factor}x attempts: missing {short}")
-    return report
+    src = Collection(base, conditions, demos_per_condition, out, keep_failed=keep_failed,
+                     max_attempts_factor=max_attempts_factor, progress=progress, seed_offset=seed_offset,
+                     driver=driver)
+    run_jobs([src], workers)
+    return src.report()
 
 
 def _progress(total: int, enabled: bool):
