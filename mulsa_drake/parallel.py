@@ -142,11 +142,11 @@ def init_worker() -> None:
     for var in _THREAD_VARS:
         os.environ[var] = "1"
     no_numpy_huge_pages()
-    import numpy  # noqa: F401, PLC0415 - load its OpenBLAS before limiting the pools
-    import torch  # noqa: PLC0415
     # torchvision (the models' ResNet-18) pulls in triton, whose bundled LLVM segfaults on load
     # in a worker that has rendered a camera image already (seen when a worker that collected
     # demonstrations then trained): load it first, as a worker that evaluates did anyway.
+    import numpy  # noqa: F401, PLC0415 - load its OpenBLAS before limiting the pools
+    import torch  # noqa: PLC0415
     import torchvision  # noqa: F401, PLC0415
     from threadpoolctl import threadpool_limits  # noqa: PLC0415
 

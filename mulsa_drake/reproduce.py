@@ -357,7 +357,8 @@ def demo_scenario(task: str, base: Scenario | None, preset: ReproducePreset) -> 
 
 
 # ------------------------------------------------------------------ stages
-def collection_source(task: str, out: Path, preset: ReproducePreset, base: Scenario | None, progress, log):
+def collection_source(task: str, methods: list[str], out: Path, preset: ReproducePreset, base: Scenario | None,
+                      progress, log):
     """The task's demonstrations (``data/<task>``) as a job source, logging when they are in."""
     from mulsa_drake.data.collect import Collection
 
@@ -370,8 +371,15 @@ def collection_source(task: str, out: Path, preset: ReproducePreset, base: Scena
         log(f"[{task}] demonstrations: {sum(rep.successes.values())} in {path} "
             f"({rep.new_episodes} new, expert success {rep.success_rate:.2f}, {rep.wall_time:.0f} s)")
 
+    # Each demonstration's training view at the sizes the methods train on, written by the
+    # worker that recorded it, so that no training process decodes and resizes the dataset.
+    views = []
+    for m in methods:
+        w = _train_config(m, task, preset, False).window
+        if (w.camera_resize_wh, w.tactile_resize_wh) not in views:
+            views.append((w.camera_resize_wh, w.tactile_resize_wh))
     src = Collection(demo_scenario(task, base, preset), conds, per_cond, path, progress=progress,
-                     keep_failed=preset.keep_failed, name=f"{task}.collect", on_done=done)
+                     keep_failed=preset.keep_failed, training_views=views, name=f"{task}.collect", on_done=done)
     src.path = path
     return src
 
@@ -628,7 +636,7 @@ def reproduce(task: str | list[str] = "all", preset: str | ReproducePreset = "qu
     sources, evaluations = [], []
     for grp in groups:
         rows = methods_for("pouring" if grp == "pouring" else grp, methods)
-        coll = collection_source(grp, outp, pr, base, progress, log)
+        coll = collection_source(grp, rows, outp, pr, base, progress, log)
         training = TrainingRuns(grp, rows, coll, outp, pr, progress, log)
         evaluations.append(Evaluations(grp, rows, training, outp, pr, base, progress, log))
         sources += [coll, training, evaluations[-1]]

@@ -87,6 +87,19 @@ def test_toy_reproduction_writes_the_report(toy_run):
     # the stage times say which malloc the workers ran on (bundled tcmalloc, see test_parallel)
     assert summary["worker_malloc"] == "libtcmalloc_minimal.so.4"
     assert "worker processes' malloc: libtcmalloc_minimal.so.4" in (out / "report.md").read_text()
+    # Every demonstration's training view was written by the worker that recorded it, and
+    # training from the views is training from the decoded episodes.
+    from test_train_cli import assert_same_episodes
+
+    from mulsa_drake.data.training import load_training_episodes, training_view_path
+
+    for task in ("packing", "pouring"):
+        ds = Dataset.open(out / "data" / task)
+        w = (TOY.train["camera_resize_wh"], TOY.train["tactile_resize_wh"])
+        assert all(training_view_path(ds.root, e, *w).is_file() for e in ds.episode_ids())
+        kw = dict(camera_wh=w[0], tactile_wh=w[1], include_failed=True)
+        decoded = load_training_episodes(ds.root, use_views=False, **kw)
+        assert_same_episodes(load_training_episodes(ds.root, **kw), decoded)
     # pouring trials are test trials (fixed cup shifted)
     assert any("pouring" in m and "trained 1 epochs" in m for m in logs)
 

@@ -42,6 +42,55 @@ def test_adapter_gives_episodes_with_every_stream(tiny_dataset):
         load_training_episodes(tiny_dataset)  # these short episodes time out
 
 
+def assert_same_episodes(a, b):
+    """Field by field, arrays bit for bit (values, dtype, shape)."""
+    import dataclasses
+
+    assert len(a) == len(b)
+    for ea, eb in zip(a, b, strict=True):
+        for f in dataclasses.fields(ea):
+            va, vb = getattr(ea, f.name), getattr(eb, f.name)
+            if isinstance(va, np.ndarray):
+                assert va.dtype == vb.dtype and va.shape == vb.shape and np.array_equal(va, vb), f.name
+            elif isinstance(va, dict):
+                assert va.keys() == vb.keys() and all(np.array_equal(va[k], vb[k]) for k in va), f.name
+            else:
+                assert va == vb, f.name
+
+
+def test_training_views_load_what_decoding_the_episodes_gives(tiny_dataset, tmp_path, monkeypatch):
+    """The stored training views (resized frames, uncompressed) give the very episodes that
+    decoding and resizing the zarr arrays gives; a view of another episode or version is
+    ignored and rewritten."""
+    import shutil
+
+    from mulsa_drake.data import training
+    from mulsa_drake.data.training import training_view_path, write_training_view
+
+    root = tmp_path / "ds"
+    shutil.copytree(tiny_dataset, root)
+    shutil.rmtree(root / training.TRAINING_VIEW_DIR, ignore_errors=True)
+    kw = dict(include_failed=True, camera_wh=(48, 36), tactile_wh=(70, 52))
+    decoded = load_training_episodes(root, use_views=False, **kw)
+    assert not (root / training.TRAINING_VIEW_DIR).exists()  # nothing written without views
+    first = load_training_episodes(root, **kw)  # decodes, writes the views
+    paths = [training_view_path(root, e.episode_id, (48, 36), (70, 52)) for e in decoded]
+    assert all(p.is_file() for p in paths) and paths[0].parent.name == "camera_48x36_tactile_70x52"
+    with monkeypatch.context() as m:
+        m.setattr(training, "training_view", lambda *a, **k: pytest.fail("decoded although a view was stored"))
+        from_views = load_training_episodes(root, **kw)
+    assert_same_episodes(first, decoded)
+    assert_same_episodes(from_views, decoded)
+    # a view made of other attributes (another recording under the same id) is not used
+    ds = Dataset.open(root)
+    rec = ds.episode(decoded[0].episode_id)
+    wrong = training.training_view(rec.group(), (48, 36), (70, 52))
+    wrong["action"] = np.zeros_like(wrong["action"])
+    write_training_view(root, rec.episode_id, wrong, {**rec.attrs, "seed": 99}, (48, 36), (70, 52))
+    assert_same_episodes(load_training_episodes(root, **kw), decoded)
+    assert_same_episodes(load_training_episodes(root, **kw), decoded)  # rewritten: right again from the view
+
+
 def _train(*args):
     return subprocess.run([sys.executable, "-m", "mulsa_drake.cli", "train", *args], capture_output=True,
                           text=True, timeout=900)

@@ -26,6 +26,7 @@ from pathlib import Path
 from mulsa_drake.config import Scenario, dump_scenario, load_scenario
 from mulsa_drake.data.recorder import condition_of, episode_id
 from mulsa_drake.data.store import Dataset, DatasetError
+from mulsa_drake.data.training import TRAINING_KEYS, training_view, write_training_view
 from mulsa_drake.parallel import JobSource, run_jobs
 
 
@@ -68,7 +69,8 @@ def scenario_for(base: Scenario, condition: str) -> Scenario:
 _LOOPS: dict = {}
 
 
-def _run_one(scenario_yaml: str, seed: int, out: str, keep_failed: bool, driver: str | None = None) -> dict:
+def _run_one(scenario_yaml: str, seed: int, out: str, keep_failed: bool, driver: str | None = None,
+             training_views: tuple = ()) -> dict:
     from mulsa_drake.data.recorder import record_episode
     from mulsa_drake.episodes import expert_for, task_for
     from mulsa_drake.station import build_station
@@ -98,6 +100,13 @@ def _run_one(scenario_yaml: str, seed: int, out: str, keep_failed: bool, driver:
     ds = Dataset.open(out)
     if rec.outcome.success or keep_failed:
         ds.write_episode(eid, rec.arrays, rec.attrs)
+        if training_views and all(k in rec.arrays for k in TRAINING_KEYS):
+            # From the arrays in memory: the stored ones are the same, and decoding them again
+            # is what the training views spare the training processes.
+            attrs = ds.episode(eid).attrs
+            for camera_wh, tactile_wh in training_views:
+                write_training_view(ds.root, eid, training_view(rec.arrays, camera_wh, tactile_wh), attrs,
+                                    camera_wh, tactile_wh)
     else:
         ds.write_failure(eid, rec.attrs)
     return {"id": eid, "condition": condition_of(sc), "success": rec.outcome.success,
@@ -117,8 +126,8 @@ class Collection(JobSource):
 
     def __init__(self, base: Scenario, conditions: list[str], demos_per_condition: int, out: str | Path, *,
                  keep_failed: bool = False, max_attempts_factor: int = 3, progress: bool = True,
-                 seed_offset: int = 0, driver: str | Path | None = None, name: str = "collect",
-                 on_done=None):
+                 seed_offset: int = 0, driver: str | Path | None = None, training_views=(),
+                 name: str = "collect", on_done=None):
         if driver is not None:
             if base.task != "packing":
                 raise ValueError(f"expert-labelled rollouts (driver=) exist for packing, not {base.task!r}: "
@@ -145,6 +154,8 @@ class Collection(JobSource):
         self.conditions, self.n, self.max_attempts = list(conditions), demos_per_condition, \
             max_attempts_factor * demos_per_condition
         self.factor, self.keep_failed, self.driver = max_attempts_factor, keep_failed, driver
+        self.training_views = tuple((None if c is None else tuple(int(v) for v in c),
+                                     None if t is None else tuple(int(v) for v in t)) for c, t in training_views)
         self.scenarios = {c: scenario_for(base, c) for c in conditions}  # validates before writing anything
         self.ds = Dataset.create_or_open(out, base.task, {"created_by": "mulsa collect"})
         self.yaml_of = {c: dump_scenario(sc) for c, sc in self.scenarios.items()}
@@ -185,7 +196,8 @@ class Collection(JobSource):
                 self.next_seed[c] += 1
                 self.attempts[c] += 1
                 self.inflight[c] += 1
-                return _run_one, (self.yaml_of[c], seed, str(self.ds.root), self.keep_failed, self.driver), c
+                return _run_one, (self.yaml_of[c], seed, str(self.ds.root), self.keep_failed, self.driver,
+                                  self.training_views), c
         return None
 
     def on_result(self, c: str, r: dict) -> None:
@@ -223,15 +235,19 @@ class Collection(JobSource):
 
 def collect(base: Scenario, conditions: list[str], demos_per_condition: int, out: str | Path, *,
             workers: int | None = None, keep_failed: bool = False, max_attempts_factor: int = 3,
-            progress: bool = True, seed_offset: int = 0, driver: str | Path | None = None) -> CollectionReport:
+            progress: bool = True, seed_offset: int = 0, driver: str | Path | None = None,
+            training_views=()) -> CollectionReport:
     """Collects ``demos_per_condition`` successful expert demonstrations per condition
-    (``driver``: that many expert-labelled rollouts of a checkpoint, see the module doc)."""
+    (``driver``: that many expert-labelled rollouts of a checkpoint, see the module doc).
+    ``training_views``: (camera (w, h), tactile (w, h)) frame sizes (None: as recorded) at which
+    each stored episode's training view is written too
+    (:func:`mulsa_drake.data.training.write_training_view`)."""
     workers = workers or os.cpu_count() or 1
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
     src = Collection(base, conditions, demos_per_condition, out, keep_failed=keep_failed,
                      max_attempts_factor=max_attempts_factor, progress=progress, seed_offset=seed_offset,
-                     driver=driver)
+                     driver=driver, training_views=training_views)
     run_jobs([src], workers)
     return src.report()
 
