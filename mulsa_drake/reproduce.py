@@ -26,6 +26,12 @@ trials). The report says which preset made it. ``train_seeds`` > 1 trains each m
 many times (seeds 0, 1, ...), evaluates every run on the same trials and pools them in the
 tables, beside each seed's own number.
 
+One pool of worker processes runs every stage of every task
+(:func:`mulsa_drake.parallel.run_jobs`): each stage's jobs come first, and the later stages'
+ready jobs (the next task's demonstrations, the trials of a method already trained) fill the
+cores it leaves idle. The demonstrations' training views (frames at the methods' sizes) are
+written as they are recorded, so the training processes do not decode the datasets.
+
 Interrupted runs resume: the datasets resume episode by episode, training from its
 ``last`` checkpoint, and evaluations that finished are kept (``eval/.../trials.json``).
 The preset is stored in ``reproduce.json``; resuming with another preset is refused.
