@@ -384,10 +384,8 @@ def collection_source(task: str, methods: list[str], out: Path, preset: Reproduc
         w = _train_config(m, task, preset, False).window
         if (w.camera_resize_wh, w.tactile_resize_wh) not in views:
             views.append((w.camera_resize_wh, w.tactile_resize_wh))
-    src = Collection(demo_scenario(task, base, preset), conds, per_cond, path, progress=progress,
-                     keep_failed=preset.keep_failed, training_views=views, name=f"{task}.collect", on_done=done)
-    src.path = path
-    return src
+    return Collection(demo_scenario(task, base, preset), conds, per_cond, path, progress=progress,
+                      keep_failed=preset.keep_failed, training_views=views, name=f"{task}.collect", on_done=done)
 
 
 def _train_config(method: str, task: str, preset: ReproducePreset, progress: bool, k: int = 0):
@@ -502,7 +500,7 @@ class TrainingRuns(JobSource):
             return None
         m, k = self._queue.pop(0)
         self._inflight += 1
-        return _train_worker, (self.task, m, str(self.collection.path), str(self.out), self.preset, k), (m, k)
+        return _train_worker, (self.task, m, str(self.collection.ds.root), str(self.out), self.preset, k), (m, k)
 
     def on_result(self, job, r: dict) -> None:
         m, k = job
