@@ -18,6 +18,7 @@ the study's pouring data), with bit-identical data, traces and weights.
 
 from __future__ import annotations
 
+import abc
 import contextlib
 import logging
 import multiprocessing as mp
@@ -155,7 +156,7 @@ def init_worker() -> None:
     logging.getLogger("drake").setLevel(logging.WARNING)
 
 
-class JobSource:
+class JobSource(abc.ABC):
     """A stream of jobs for :func:`run_jobs`: collection episodes, training runs, trials.
 
     ``next_job()`` returns a job that can start now, as ``(function, args, tag)`` (the
@@ -169,18 +170,21 @@ class JobSource:
     name: str = "jobs"
     ended: bool = False  # set by run_jobs when it has seen the source finished (before on_finish)
 
+    @abc.abstractmethod
     def next_job(self):
-        raise NotImplementedError
+        """A job that can start now, ``(function, args, tag)``, or None."""
 
+    @abc.abstractmethod
     def on_result(self, tag, result) -> None:
-        raise NotImplementedError
+        """Takes the return value of the job tagged ``tag``."""
 
     @property
+    @abc.abstractmethod
     def finished(self) -> bool:
-        raise NotImplementedError
+        """Nothing left to run or to wait for."""
 
-    def on_finish(self) -> None:
-        pass
+    def on_finish(self) -> None:  # noqa: B027 - optional hook, nothing to do by default
+        """Called once by :func:`run_jobs` after ``finished``; by default nothing."""
 
 
 def run_jobs(sources: list[JobSource], workers: int) -> dict[str, tuple[float, float]]:
