@@ -57,6 +57,28 @@ def test_responses_exclude_each_other_on_the_slanted_pair(packing_scenario_facto
     assert not push_on_hard.success and not avoid_on_soft.success
 
 
+def test_pushing_on_the_hard_wedge_fails_only_seconds_after_the_touch(packing_scenario_factory):
+    """How long a policy may push on the hard wedge before it must slide: the wedge deflects
+    the compliant arm (the TCP drifts +x down the slope while it descends), so the load grows
+    by only ~0.2 N a tick. An expert that slides only once the load passes 5 N, more than 1.5 s
+    after the first touch, still inserts; one that waits for 8 N pushes until the peg tilts
+    past the limit, at a load of 6-8 N. A policy that reads the wedge from touch a second after
+    touching it therefore passes without the click (docs/reproduce.md, session 23)."""
+    sc = packing_scenario_factory("hard_slanted")
+    runs = {thr: _expert_episode(sc, SEEDS[0], contact_threshold=thr, response_noise_prob=0.0,
+                                 hesitation_prob=0.0) for thr in (5.0, 8.0)}
+    late, too_late = runs[5.0], runs[8.0]
+    assert late[0].success, late[0]
+    force = late[1]["privileged.force"]
+    touch, react = np.flatnonzero(force > 0.05)[0], np.flatnonzero(force > 5.0)[0]
+    assert react - touch > 15, f"the load reached 5 N {react - touch} ticks after the first touch"
+    p_WT = late[1]["observation.state.tcp_pose"][:, :3]
+    assert p_WT[react, 0] - p_WT[touch, 0] > 2e-3  # deflected +x down the slope (4.2 mm), no x command
+    assert (late[2][touch:react, :2] == 0).all()
+    assert not too_late[0].success and too_late[0].reason == "object_tilted", too_late[0]
+    assert 6.0 < too_late[1]["privileged.force"].max() < 8.0
+
+
 def test_expert_rejects_bad_settings(packing_scenario_factory):
     scene = build_station(packing_scenario_factory("back_flat")).scene
     for kw, fragment in (({"slide_load": (5.0, 1.0)}, r"slide_load must be \(low, high\)"),

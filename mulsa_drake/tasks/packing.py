@@ -5,8 +5,10 @@ object). The pocket is 80 x 80 mm; a bump sits 20-40 mm below the rim and blocks
 the straight way down, each base in its own way (see ``mulsa_drake.geometry``):
 
 * ``hard_slanted``: a rigid 45 deg slope across the centre, a gap behind it (+x).
-  Pushing down jams the peg (excessive force); the response is to slide +x down
-  the slope under a light load until the peg drops past its end, and insert.
+  Pushing on tilts the peg in the grasp past the limit (at 6-8 N, about 5 s after
+  the touch: the slope deflects the compliant arm +x, so the load grows by only
+  ~0.2 N a tick); the response is to slide +x down the slope under a light load
+  until the peg drops past its end, and insert.
 * ``soft_slanted``: the same slope made of sponge (compliant, strongly
   dissipative) with a hard step where the hard base has its gap. Pushing down
   squeezes the sponge and inserts; moving +x lands on the hard step.
@@ -19,7 +21,9 @@ the straight way down, each base in its own way (see ``mulsa_drake.geometry``):
   towel (soft: may be squeezed).
 
 So every response fails on some other base, hard and soft slanted feel alike at
-first contact (they differ in sound), the two flat bumps tilt the peg in the
+first contact (they differ in sound; within about 1 N the wedge's load, along its
+45 deg normal where the sponge's turns vertical, tells them apart by touch too, long
+before pushing on fails: docs/reproduce.md, session 23), the two flat bumps tilt the peg in the
 grasp about different axes (touch tells them apart), and the walls hide the bump
 from the camera once the peg is inside.
 
