@@ -138,9 +138,7 @@ def load_training_episodes(path: str | Path, *, task: str | None = None, camera_
         view = _read_training_view(vpath, rec.attrs) if use_views else None
         if view is None:
             g = rec.group()
-            needed = ("observation.images.camera", "observation.images.tactile_left", "observation.audio",
-                      "action")
-            missing = [k for k in needed if k not in g]
+            missing = [k for k in TRAINING_KEYS if k not in g]
             if missing:
                 raise DatasetError(f"episode {rec.episode_id} lacks {missing}: record with the camera, GelSight "
                                    "and microphone enabled to train on it")
