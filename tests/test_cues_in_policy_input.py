@@ -17,9 +17,12 @@ read-out of the latest frame of one modality, fitted on the other episodes
   pocket's centre, beyond the alignment spread).
 * Slanted bumps, 0.3 s after the first touch (before the expert's hard-slanted response at
   2 N): the microphone labels every episode (a hard wedge rings, the sponge thuds), the
-  camera no more than 3 in 4. Touch is not asserted: at first touch the two feel alike
+  camera no more than 3 in 4. Touch is not asserted: at equal load the two feel alike
   (tests/test_gelsight_station.py), but the sponge loads the peg more slowly, which a
   read-out a few tenths of a second later does find (docs/reproduce.md, session 9).
+* Slanted bumps, at the first touch: the rigid wedge loads the peg within the tick of the
+  touch and shows in the tactile input the tick after it; the sponge does not (the reason
+  V+T need not confuse the two here: docs/reproduce.md, session 24).
 """
 
 from __future__ import annotations
@@ -59,9 +62,9 @@ def first_touch_time(record) -> float:
 
 
 @pytest.fixture(scope="module")
-def decision_inputs(tmp_path_factory):
-    """{pair: {modality: (features (E, n), label (E,) +1 for the pair's first base, else -1)}}: each
-    episode's latest frame at its decision (flat: response onset; slanted: first touch + 0.3 s)."""
+def demos(tmp_path_factory):
+    """(training episodes, stored records by id, quick window): DEMOS_PER_BASE expert
+    demonstrations of each flat and slanted base."""
     out = tmp_path_factory.mktemp("demos")
     sc = Scenario()
     sc.task = "packing"
@@ -71,6 +74,14 @@ def decision_inputs(tmp_path_factory):
                                       tactile_wh=window.tactile_resize_wh)
     assert sorted(ep.condition for ep in episodes) == sorted((FLAT + SLANTED) * DEMOS_PER_BASE)
     records = {rec.episode_id: rec for rec in Dataset.open(out).episodes()}
+    return episodes, records, window
+
+
+@pytest.fixture(scope="module")
+def decision_inputs(demos):
+    """{pair: {modality: (features (E, n), label (E,) +1 for the pair's first base, else -1)}}: each
+    episode's latest frame at its decision (flat: response onset; slanted: first touch + 0.3 s)."""
+    episodes, records, window = demos
     inputs = {}
     for pair in (FLAT, SLANTED):
         feats, labels = {m: [] for m in "vat"}, []
@@ -127,4 +138,37 @@ def test_sound_tells_hard_from_soft_slanted_after_first_touch(decision_inputs):
     msg = f"slanted bumps, held-out episodes labelled correctly (of {total}): {n}"
     assert n["a"] == total, msg
     assert n["v"] <= 0.75 * total, msg
+    print("\n" + msg)
+
+
+def test_the_rigid_wedge_is_felt_at_the_first_touch_and_the_sponge_is_not(demos):
+    """Why V+T need not confuse the slanted bumps here (finding 5, docs/reproduce.md, session 24).
+
+    The wedge is rigid: in the 0.1 s tick in which the peg meets it, the felt load jumps to
+    the arm's stiffness times the overshoot (0.12-1.83 N over run 40's 10 seeds). The
+    sponge yields: its first tick over TOUCH_N carries 0.05-0.07 N. So at the first touch the
+    wedge already shows in the policy's own tactile input, the tick after it clearly above
+    the frame-to-frame sensor noise, while the sponge's frames change by no more than that
+    noise; a reaction one tick after the click is a reaction by touch."""
+    episodes, records, window = demos
+    load, change, noise = {}, {}, {}
+    for ep in (e for e in episodes if e.condition in SLANTED):
+        force = records[ep.episode_id].array("privileged.force")
+        tick = int(np.argmax(force > TOUCH_N))
+        assert tick >= SETTLED, f"{ep.episode_id}: touched the bump at tick {tick}, before the descent"
+        batch = WindowDataset([ep], window, "t", "packing", training=False).collate(
+            [tick - 2, tick - 1, tick + 1])
+        frames = batch.inputs["t"].dense()[:, -1].numpy().astype(np.float64) * 255.0  # grey levels
+        load.setdefault(ep.condition, []).append(float(force[tick]))
+        noise.setdefault(ep.condition, []).append(float(np.abs(frames[1] - frames[0]).mean()))
+        change.setdefault(ep.condition, []).append(float(np.abs(frames[2] - frames[1]).mean()))
+    hard, soft = SLANTED
+    msg = (f"first-touch load N {load}; tactile change over the touch (grey levels, mean abs) {change}; "
+           f"frame-to-frame noise {noise}")
+    # Measured (seeds 0-3): load wedge 0.31-1.83 N, sponge 0.055-0.070 N; change wedge
+    # 2.37-7.99, sponge 1.32-1.35, noise 1.30-1.33 grey levels.
+    assert min(load[hard]) > 3.0 * max(load[soft]), msg
+    assert max(load[soft]) < 0.1, msg
+    assert min(c - n for c, n in zip(change[hard], noise[hard])) > 0.5, msg
+    assert max(c - n for c, n in zip(change[soft], noise[soft])) < 0.2, msg
     print("\n" + msg)
