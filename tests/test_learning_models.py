@@ -322,14 +322,18 @@ def test_sample_weights_give_the_weighted_mean_cross_entropy(per_dim):
     torch.testing.assert_close(w, rep)
 
 
-def test_modality_dropout_zeroes_whole_modalities_in_training_only():
-    cfg = tiny_model_config("mulsa", "vat", modality_dropout=0.4)
-    model = build_model(cfg, load_pretrained=False)
-    b, n, d = 200, cfg.n_obs, cfg.feature_dim
+def _dropout_features(batch: int, **model_kw):
+    """(config, model in training mode, per-modality features (B, N, D) that are nowhere zero)."""
+    cfg = tiny_model_config("mulsa", "vat", **model_kw)
+    model = build_model(cfg, load_pretrained=False).train()
     g = torch.Generator().manual_seed(0)
-    xs = [torch.rand(b, n, d, generator=g) + 0.5 for _ in cfg.modalities]  # nowhere zero
-    model.train()
+    xs = [torch.rand(batch, cfg.n_obs, cfg.feature_dim, generator=g) + 0.5 for _ in cfg.modalities]
     torch.manual_seed(1)
+    return cfg, model, xs
+
+
+def test_modality_dropout_zeroes_whole_modalities_in_training_only():
+    cfg, model, xs = _dropout_features(200, modality_dropout=0.4)
     ys = model.drop_modalities(xs)
     kept = torch.stack([(y == x).flatten(1).all(1) for x, y in zip(xs, ys, strict=True)], 1)
     zeroed = torch.stack([(y == 0).flatten(1).all(1) for y in ys], 1)
@@ -341,3 +345,23 @@ def test_modality_dropout_zeroes_whole_modalities_in_training_only():
     assert all(y is x for x, y in zip(xs, model.drop_modalities(xs), strict=True))
     with pytest.raises(ValueError, match=r"modality_dropout must be in \[0, 1\), got 1.0"):
         tiny_model_config("mulsa", "vat", modality_dropout=1.0)
+
+
+def test_history_dropout_zeroes_a_samples_older_observations_in_training_only():
+    cfg, model, xs = _dropout_features(400, history_dropout=0.5)
+    ys = model.drop_history(xs)
+    for x, y in zip(xs, ys, strict=True):
+        assert torch.equal(y[:, -1], x[:, -1])  # the newest observation is always kept
+    older_zeroed = torch.stack([(y[:, :-1] == 0).flatten(1).all(1) for y in ys], 1)
+    older_kept = torch.stack([(y[:, :-1] == x[:, :-1]).flatten(1).all(1) for x, y in zip(xs, ys, strict=True)], 1)
+    # per sample: every modality's history dropped together, or none of it
+    assert bool((older_zeroed.all(1) | older_kept.all(1)).all())
+    assert 0.5 - 0.08 < older_zeroed.all(1).float().mean().item() < 0.5 + 0.08
+    model.eval()
+    assert all(y is x for x, y in zip(xs, model.drop_history(xs), strict=True))
+    # a one-observation window has no history to drop
+    model.train()
+    x1 = [torch.rand(4, 1, cfg.feature_dim) for _ in cfg.modalities]
+    assert all(y is x for x, y in zip(x1, model.drop_history(x1), strict=True))
+    with pytest.raises(ValueError, match=r"history_dropout must be in \[0, 1\), got -0.1"):
+        tiny_model_config("mulsa", "vat", history_dropout=-0.1)

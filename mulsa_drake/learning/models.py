@@ -80,6 +80,11 @@ class ModelConfig:
             and modality; a sample keeps at least one modality. It stops a fused policy from
             fitting its decisions to the modality that identifies an episode most easily
             (session 16: the camera) while another carries the cue. 0: off.
+        history_dropout: in training only, the probability that a sample's older observations
+            (all but the newest of every modality) are zeroed before the fusion, drawn per
+            sample. Such a sample must be decided from the present alone, not from the motion
+            the history shows (the copycat policy of Wen et al., NeurIPS 2020, which keeps
+            going the way it already goes). 0: off.
         token_mode: "per_frame" (paper, M*N tokens) or "per_modality" (authors' code, M tokens).
         attention_average_heads: return attention averaged over heads (B, T, T) instead of
             per head (B, heads, T, T).
@@ -104,6 +109,7 @@ class ModelConfig:
     mlp_hidden: tuple[int, ...] = (1024, 1024)
     dropout: float = 0.0
     modality_dropout: float = 0.0
+    history_dropout: float = 0.0
     token_mode: str = "per_frame"
     attention_average_heads: bool = False
     head: str = "joint"
@@ -133,6 +139,8 @@ class ModelConfig:
             raise ValueError("vision_weights are ResNet-18 weights; they need encoder='resnet18'")
         if not (isinstance(self.modality_dropout, (int, float)) and 0.0 <= self.modality_dropout < 1.0):
             raise ValueError(f"modality_dropout must be in [0, 1), got {self.modality_dropout!r}")
+        if not (isinstance(self.history_dropout, (int, float)) and 0.0 <= self.history_dropout < 1.0):
+            raise ValueError(f"history_dropout must be in [0, 1), got {self.history_dropout!r}")
         for name in ("n_obs", "feature_dim", "num_heads", "lstm_hidden"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -554,10 +562,22 @@ class PolicyNet(nn.Module):
             keep[none.nonzero()[:, 0], pick] = True
         return [x * keep[:, i].view(b, 1, 1).to(x.dtype) for i, x in enumerate(xs)]
 
+    def drop_history(self, xs: list[torch.Tensor]) -> list[torch.Tensor]:
+        """``xs`` (per modality, (B, N, D)) with each sample's N - 1 older observations zeroed
+        in every modality with probability ``config.history_dropout`` (training only)."""
+        p = self.config.history_dropout
+        if not (self.training and p > 0 and xs[0].shape[1] > 1):
+            return xs
+        b, n = xs[0].shape[:2]
+        drop = torch.rand(b, device=xs[0].device) < p
+        keep = torch.ones(b, n, 1, device=xs[0].device)
+        keep[drop, :-1] = 0.0
+        return [x * keep.to(x.dtype) for x in xs]
+
     def fuse(self, feats: Mapping[str, torch.Tensor]) -> PolicyOutput:
         """Fusion + heads from per-modality features (B, N, D)."""
         c = self.config
-        xs = self.drop_modalities([feats[m] for m in c.modalities])
+        xs = self.drop_history(self.drop_modalities([feats[m] for m in c.modalities]))
         b = xs[0].shape[0]
         attn = None
         if c.method == "mulsa":
