@@ -106,7 +106,7 @@ def _expert_episode(scenario, seed: int, **expert_kw):
     return outcome, arrays, arrays["action"].astype(int), arrays["action.executed"].astype(int)
 
 
-@pytest.mark.parametrize("wrong_way, lo, hi", [("confusable", 3, 6), ("any", 10, 15)])
+@pytest.mark.parametrize("wrong_way, lo, hi", [("confusable", 3, 6), ("any", 10, 15), ("+x", 3, 6)])
 def test_dart_perturbed_response_runs_and_the_label_stays_the_experts(wrong_way, lo, hi,
                                                                       packing_scenario_factory):
     """A perturbed response goes a wrong lateral way for ``response_noise_ticks`` ticks
@@ -128,6 +128,8 @@ def test_dart_perturbed_response_runs_and_the_label_stays_the_experts(wrong_way,
     assert (ex[k:k + n, :2] == wrong).all() and np.abs(wrong).sum() == 1 and tuple(wrong) != (-1, 0)
     if wrong_way == "confusable":
         assert tuple(wrong) == (0, -1)
+    if wrong_way == "+x":
+        assert tuple(wrong) == (1, 0)  # a named direction, whatever the base
     # The wrong way keeps the light load (the regulation is the expert's) and the peg upright.
     assert arrays["privileged.force"][k:k + n].max() < 10.0
     assert arrays["privileged.tilt_deg"][k:k + n].max() < 5.0

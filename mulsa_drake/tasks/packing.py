@@ -273,7 +273,10 @@ _WRONG_WAYS = ((1, 0), (-1, 0), (0, 1), (0, -1))  # lateral directions of a pert
 # apart). A "confusable" wrong start (an option) goes the lateral way of the other base's response.
 CONFUSABLE_BASE = {"back_flat": "left_flat", "left_flat": "back_flat",
                    "hard_slanted": "soft_slanted", "soft_slanted": "hard_slanted"}
-WRONG_WAY_MODES = ("confusable", "any")
+# A wrong start in one named lateral direction on every base (a fixed path that needs no touch,
+# e.g. benchmarks/bench_flat_escapes.py).
+_NAMED_WAYS = {"-x": (-1, 0), "+x": (1, 0), "-y": (0, -1), "+y": (0, 1)}
+WRONG_WAY_MODES = ("confusable", "any", *_NAMED_WAYS)
 ALIGN_NOISE = 0.004  # m: the expert's alignment-target variation on the printed bases
 # (below geometry.FLAT_SHELF_EDGE, so a flat shelf always carries an off-axis crescent)
 REAL_ALIGN_NOISE = 0.0008  # m: in the real-object box
@@ -319,8 +322,10 @@ class ScriptedPackingPolicy(LeafSystem):
     take the response from touch and sound rather than from where the object is seen.
     With probability ``response_noise_prob`` per contact the first ticks of the response
     go a wrong lateral way, then the response goes on: the recovery a policy needs when it
-    starts the wrong way. ``wrong_way="any"`` (default) one of the four directions, not the
-    response's; ``"confusable"`` the way of the response to the base this one is mistaken
+    starts the wrong way. ``wrong_way="any"`` (default) one of the four directions, drawn
+    uniformly (the response's own among them: then the start is not wrong); ``"-x"``,
+    ``"+x"``, ``"-y"`` or ``"+y"`` that direction on every base (with the response, a fixed
+    path that needs no touch); ``"confusable"`` the way of the response to the base this one is mistaken
     for (``CONFUSABLE_BASE``: -y on the back shelf, -x on the left one, none on the hard
     slope, +x on the sponge), the mistake the learned policies make (with ``"any"`` only a
     quarter of a flat bump's wrong starts go the other flat's way). Session 19 measured it
@@ -478,7 +483,9 @@ class ScriptedPackingPolicy(LeafSystem):
                 if self.response != "by_contact":
                     if self._response_noise_prob > 0 and rng.random() < self._response_noise_prob:
                         mem["wrong_left"] = _draw_ticks(rng, self._response_noise_ticks)
-                        if self._wrong_way == "confusable" and self._confused_way is not None:
+                        if self._wrong_way in _NAMED_WAYS:
+                            mem["wrong_dir"] = _NAMED_WAYS[self._wrong_way]
+                        elif self._wrong_way == "confusable" and self._confused_way is not None:
                             mem["wrong_dir"] = self._confused_way
                         else:
                             mem["wrong_dir"] = _WRONG_WAYS[int(rng.integers(len(_WRONG_WAYS)))]
