@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import time
 from collections import Counter
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -58,14 +57,13 @@ def _policy(station, way: str):
     raise ValueError(f"unknown way {way!r}")
 
 
-def run_way(base: str, way: str, seeds: list[int]) -> tuple[str, str, list[tuple[bool, str, float]], float]:
-    """(base, way, per seed (success, reason, tip offset along the wrong axis in mm), wall s)."""
+def run_way(base: str, way: str, seeds: list[int]) -> tuple[str, str, list[tuple[bool, str, float]]]:
+    """(base, way, per seed (success, reason, tip offset along the wrong axis in mm))."""
     from mulsa_drake.config import Scenario
     from mulsa_drake.station import build_station
     from mulsa_drake.tasks.common import EpisodeLoop
     from mulsa_drake.tasks.packing import PackingTask
 
-    t0 = time.perf_counter()
     sc = Scenario()
     sc.packing.base = base
     sc.camera.enabled = sc.gelsight.enabled = sc.microphone.enabled = False
@@ -76,7 +74,7 @@ def run_way(base: str, way: str, seeds: list[int]) -> tuple[str, str, list[tuple
     for seed in seeds:
         o = loop.run(seed)
         rows.append((bool(o.success), o.reason, 1000.0 * abs(o.info["tip_offset_xy"][WRONG_AXIS[base]])))
-    return base, way, rows, time.perf_counter() - t0
+    return base, way, rows
 
 
 def main() -> None:
@@ -99,7 +97,7 @@ def main() -> None:
     with worker_pool(args.workers) as pool:
         futures = [pool.submit(run_way, b, w, seeds) for b in FLAT for w in ways]
         for f in tqdm(futures, desc="ways", unit="way"):
-            base, way, rows, wall = f.result()
+            base, way, rows = f.result()
             results[base, way] = rows
 
     print(f"\n{len(seeds)} seeds per row ({seeds[0]}-{seeds[-1]}); wrong axis: y on back_flat, x on left_flat\n")

@@ -137,10 +137,10 @@ class ModelConfig:
             raise ValueError(f"unknown encoder {self.encoder!r}; expected one of {ENCODERS}")
         if self.vision_weights and self.encoder != "resnet18":
             raise ValueError("vision_weights are ResNet-18 weights; they need encoder='resnet18'")
-        if not (isinstance(self.modality_dropout, (int, float)) and 0.0 <= self.modality_dropout < 1.0):
-            raise ValueError(f"modality_dropout must be in [0, 1), got {self.modality_dropout!r}")
-        if not (isinstance(self.history_dropout, (int, float)) and 0.0 <= self.history_dropout < 1.0):
-            raise ValueError(f"history_dropout must be in [0, 1), got {self.history_dropout!r}")
+        for name in ("modality_dropout", "history_dropout"):
+            p = getattr(self, name)
+            if not (isinstance(p, (int, float)) and 0.0 <= p < 1.0):
+                raise ValueError(f"{name} must be in [0, 1), got {p!r}")
         for name in ("n_obs", "feature_dim", "num_heads", "lstm_hidden"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")

@@ -267,15 +267,16 @@ EXPERT_RESPONSE = {
 _SHIFT = {"avoid_back": (1, 0), "avoid_front": (-1, 0), "avoid_right": (0, -1), "avoid_front_right": (-1, -1)}
 
 ALIGN, DESCEND, BACK_OFF, SHIFT, INSERT, SLIDE = range(6)
-_WRONG_WAYS = ((1, 0), (-1, 0), (0, 1), (0, -1))  # lateral directions of a perturbed response
+# Lateral directions of a perturbed response, by name (``wrong_way`` may name one: a wrong
+# start that way on every base, a fixed path that needs no touch, e.g.
+# benchmarks/bench_flat_escapes.py).
+_NAMED_WAYS = {"+x": (1, 0), "-x": (-1, 0), "+y": (0, 1), "-y": (0, -1)}
+_WRONG_WAYS = tuple(_NAMED_WAYS.values())
 # The base each printed base is mistaken for: the flat bumps look and sound alike (touch
 # tells them apart), the slanted ones look and at first touch feel alike (sound tells them
 # apart). A "confusable" wrong start (an option) goes the lateral way of the other base's response.
 CONFUSABLE_BASE = {"back_flat": "left_flat", "left_flat": "back_flat",
                    "hard_slanted": "soft_slanted", "soft_slanted": "hard_slanted"}
-# A wrong start in one named lateral direction on every base (a fixed path that needs no touch,
-# e.g. benchmarks/bench_flat_escapes.py).
-_NAMED_WAYS = {"-x": (-1, 0), "+x": (1, 0), "-y": (0, -1), "+y": (0, 1)}
 WRONG_WAY_MODES = ("confusable", "any", *_NAMED_WAYS)
 ALIGN_NOISE = 0.004  # m: the expert's alignment-target variation on the printed bases
 # (below geometry.FLAT_SHELF_EDGE, so a flat shelf always carries an off-axis crescent)
