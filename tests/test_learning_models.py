@@ -55,6 +55,8 @@ def expected_params(cfg: ModelConfig) -> int:
     total += d * out + out
     if cfg.aux_pose_head:
         total += fused * 256 + 256 + 256 * 6 + 6
+    if cfg.aux_contact_head:  # one linear head per modality over the task's contact conditions
+        total += M * (D * 5 + 5)
     return total
 
 
@@ -365,3 +367,83 @@ def test_history_dropout_zeroes_a_samples_older_observations_in_training_only():
     assert all(y is x for x, y in zip(x1, model.drop_history(x1), strict=True))
     with pytest.raises(ValueError, match=r"history_dropout must be in \[0, 1\), got -0.1"):
         tiny_model_config("mulsa", "vat", history_dropout=-0.1)
+
+
+def _felt_condition_episodes(n_per_condition: int = 3, contact_from_s: float = 1.5):
+    """Tiny packing episodes, back and left flat, whose condition shows only in touch and only
+    once the held object touches (recorded load from ``contact_from_s``): one pad's gel
+    brightens, the left pad on the left shelf, the right pad on the back one. The action
+    labels, the camera and the audio are alike on both conditions."""
+    import dataclasses
+
+    eps = []
+    for i in range(2 * n_per_condition):
+        cond = ("back_flat", "left_flat")[i % 2]
+        ep = tiny_episodes(n=1, duration_s=3.0, seed0=i // 2)[0]  # the same streams for both
+        left, right = ep.tactile_left.copy(), ep.tactile_right.copy()
+        touched = ep.tactile_times >= contact_from_s
+        pad = left if cond == "left_flat" else right
+        pad[touched] = np.clip(pad[touched].astype(np.int16) + 80, 0, 255).astype(np.uint8)
+        load = np.where(ep.action_times >= contact_from_s, 3.0, 0.0)
+        eps.append(dataclasses.replace(ep, condition=cond, episode_id=f"{cond}_{i}", tactile_left=left,
+                                       tactile_right=right, proprio={**ep.proprio, "load": load}))
+    return eps
+
+
+def test_contact_targets_name_the_base_only_while_the_object_touches():
+    from mulsa_drake.learning.dataset import contact_targets
+    from mulsa_drake.learning.episode import CONTACT_CONDITIONS, CONTACT_LOAD
+
+    load = np.array([0.0, CONTACT_LOAD, CONTACT_LOAD + 0.01, 4.0, 0.2])
+    k = CONTACT_CONDITIONS["packing"].index("left_flat")
+    assert contact_targets("packing", "left_flat", load).tolist() == [-1, -1, k, k, -1]
+    assert contact_targets("packing", "no_such_base", load).tolist() == [-1] * 5
+    with pytest.raises(ValueError, match="aux_contact_head: task 'pouring' has no contact conditions"):
+        tiny_model_config("mulsa", "va", task="pouring", aux_contact_head=True)
+
+
+def test_aux_contact_head_trains_the_touch_encoder_to_tell_the_shelves_apart():
+    """Labels, camera and audio are alike on both shelves, so only the auxiliary contact
+    loss asks for the shelf: after training, the tactile head names it at the contact ticks
+    and the vision head cannot (no cue); out of training mode the heads are not evaluated."""
+    torch.manual_seed(0)
+    ds = WindowDataset(_felt_condition_episodes(), tiny_window(), "vat")
+    assert ds.has_contact
+    cfg = tiny_model_config("mulsa", "vat", aux_contact_head=True)
+    model = build_model(cfg, load_pretrained=False)
+    model.set_normalization(ds.normalization_stats())
+    assert count_parameters(model) == expected_params(cfg)
+    b = next(ds.iter_batches(64, shuffle=True, seed=0, augment=False))
+    model.train()
+    out = model(b.inputs)
+    assert out.contact_logits.shape == (b.size, 3, 5)
+    action_only, _ = policy_loss(PolicyOutput(out.logits), b.labels, b.actions)
+    no_target, _ = policy_loss(out, b.labels, b.actions, contact=torch.full_like(b.contact, -1))
+    torch.testing.assert_close(no_target, action_only)  # windows out of contact add nothing
+    with_aux, _ = policy_loss(out, b.labels, b.actions, contact=b.contact, aux_contact_weight=2.0)
+    hit = b.contact >= 0
+    ce = F.cross_entropy(out.contact_logits[hit].flatten(0, 1), b.contact[hit].repeat_interleave(3))
+    torch.testing.assert_close(with_aux, action_only + 2.0 * ce)
+    with pytest.raises(ValueError, match="no contact targets"):
+        policy_loss(out, b.labels, b.actions)
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    for epoch in range(12):
+        for b in ds.iter_batches(32, shuffle=True, seed=0, epoch=epoch, augment=True):
+            loss, _ = policy_loss(model(b.inputs), b.labels, b.actions, contact=b.contact)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+    hits = {m: 0 for m in cfg.modalities}
+    total = 0
+    with torch.no_grad():
+        for b in ds.iter_batches(64, shuffle=False, augment=False):
+            out = model(b.inputs)  # still training mode: BatchNorm on batch statistics
+            hit = b.contact >= 0
+            for i, m in enumerate(cfg.modalities):
+                hits[m] += int((out.contact_logits[hit, i].argmax(-1) == b.contact[hit]).sum())
+            total += int(hit.sum())
+        model.eval()
+        assert model(b.inputs).contact_logits is None
+    acc = {m: h / total for m, h in hits.items()}
+    assert acc["t"] > 0.95, acc
+    assert acc["v"] < 0.8 and acc["a"] < 0.8, acc

@@ -43,14 +43,15 @@ TRAINING_KEYS = ("observation.images.camera", "observation.images.camera.timesta
                  "observation.state.tcp_pose")
 #: Folder, inside a dataset, of its training views (:func:`write_training_view`).
 TRAINING_VIEW_DIR = "training_views"
-_VIEW_VERSION = 1
+_VIEW_VERSION = 2  # 2: the load on the held object (packing)
 
 
 def training_view(arrays, camera_wh=None, tactile_wh=None) -> dict[str, np.ndarray]:
     """What training reads of one episode, from its stored ``arrays`` (numpy or zarr arrays by
     key, :data:`TRAINING_KEYS`): frames resized to ``camera_wh`` / ``tactile_wh`` (w, h) px with
     the loader's own resize (None: as recorded), float32 audio, int8 actions, the (K, 6) pose
-    target (:func:`_ee_pose6`), and ``camera_source_wh``, the recorded (w, h)."""
+    target (:func:`_ee_pose6`), the (K,) load on the held object (N, where the task records
+    ``privileged.force``: packing), and ``camera_source_wh``, the recorded (w, h)."""
     from mulsa_drake.learning.preprocess import resize_frames
 
     cam = np.asarray(arrays["observation.images.camera"][...])
@@ -68,6 +69,8 @@ def training_view(arrays, camera_wh=None, tactile_wh=None) -> dict[str, np.ndarr
                 action_times=np.asarray(arrays["action.timestamp"][...]),
                 action=np.asarray(arrays["action"][...]).astype(np.int8),
                 ee_pose=_ee_pose6(np.asarray(arrays["observation.state.tcp_pose"][...])))
+    if "privileged.force" in arrays:
+        view["load"] = np.asarray(arrays["privileged.force"][...], np.float32).reshape(-1)
     return view
 
 
@@ -149,12 +152,15 @@ def load_training_episodes(path: str | Path, *, task: str | None = None, camera_
                 except OSError:
                     pass  # a read-only dataset: load it the long way next time too
         rate = int((rec.attrs.get("rates") or {}).get("audio_hz") or 44100)
+        proprio = {"ee_pose": view["ee_pose"]}
+        if "load" in view:
+            proprio["load"] = view["load"]
         episodes.append(Episode(
             task=ds.task, condition=rec.attrs["condition"], episode_id=rec.episode_id,
             camera_times=view["camera_times"], camera=view["camera"],
             tactile_times=view["tactile_times"], tactile_left=view["tactile_left"],
             tactile_right=view["tactile_right"], audio=view["audio"], audio_rate=rate,
-            action_times=view["action_times"], action=view["action"], proprio={"ee_pose": view["ee_pose"]},
+            action_times=view["action_times"], action=view["action"], proprio=proprio,
             camera_source_wh=tuple(int(v) for v in view["camera_source_wh"]),
             plant_time_step=_recorded_time_step(rec.attrs.get("scenario")),
         ))

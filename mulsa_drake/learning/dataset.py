@@ -35,7 +35,14 @@ import numpy as np
 import torch
 
 from mulsa_drake.learning import preprocess
-from mulsa_drake.learning.episode import ACTION_DIMS, TASKS, Episode, action_to_class
+from mulsa_drake.learning.episode import (
+    ACTION_DIMS,
+    CONTACT_CONDITIONS,
+    CONTACT_LOAD,
+    TASKS,
+    Episode,
+    action_to_class,
+)
 
 MODALITY_ORDER = "vat"
 MODALITY_NAMES = {"v": "vision", "a": "audio", "t": "tactile"}
@@ -186,6 +193,7 @@ class Batch:
     episode_index: torch.Tensor  # (B,)
     tick_index: torch.Tensor  # (B,)
     pose: torch.Tensor | None = None  # (B, 6) float, if the episodes have proprio["ee_pose"]
+    contact: torch.Tensor | None = None  # (B,) int64 contact condition or -1, if proprio["load"]
 
     @property
     def size(self) -> int:
@@ -202,7 +210,8 @@ class Batch:
     def to(self, device) -> "Batch":
         return Batch({m: s.to(device) for m, s in self.inputs.items()}, self.labels.to(device),
                      self.actions.to(device), self.episode_index, self.tick_index,
-                     None if self.pose is None else self.pose.to(device))
+                     None if self.pose is None else self.pose.to(device),
+                     None if self.contact is None else self.contact.to(device))
 
     def num_unique_frames(self) -> dict[str, int]:
         return {m: int(s.frames.shape[0]) for m, s in self.inputs.items()}
@@ -220,6 +229,7 @@ class EpisodeCache:
     labels: np.ndarray | None = None  # (K,)
     actions: np.ndarray | None = None  # (K, d)
     pose: np.ndarray | None = None  # (K, 6)
+    contact: np.ndarray | None = None  # (K,) int64: contact_targets
     tick_stride: int = 5  # ticks between consecutive observations of a window
 
     @property
@@ -269,9 +279,20 @@ def build_episode_cache(ep: Episode, window: WindowConfig, modalities: str,
     cache.labels = action_to_class(cache.actions)
     if "ee_pose" in ep.proprio:
         cache.pose = np.asarray(ep.proprio["ee_pose"], np.float32)
+    if "load" in ep.proprio:
+        cache.contact = contact_targets(ep.task, ep.condition, ep.proprio["load"])
     dt = np.median(np.diff(ep.action_times)) if len(ep.action_times) > 1 else window.spacing_s
     cache.tick_stride = max(1, int(round(window.spacing_s / dt)))
     return cache
+
+
+def contact_targets(task: str, condition: str, load: np.ndarray) -> np.ndarray:
+    """(K,) int64 targets of the auxiliary contact head: the index of ``condition`` in
+    ``CONTACT_CONDITIONS[task]`` at ticks whose ``load`` (N, on the held object) exceeds
+    ``CONTACT_LOAD``, -1 (no target) elsewhere and for a condition not in the list."""
+    names = CONTACT_CONDITIONS[task]
+    idx = names.index(condition) if condition in names else -1
+    return np.where(np.asarray(load, np.float64).reshape(-1) > CONTACT_LOAD, idx, -1).astype(np.int64)
 
 
 def keyframe_mask(actions: np.ndarray, hold: int = 5, span: int = 3) -> np.ndarray:
@@ -415,6 +436,11 @@ class WindowDataset(torch.utils.data.Dataset):
     @property
     def has_pose(self) -> bool:
         return all(c.pose is not None for c in self.caches)
+
+    @property
+    def has_contact(self) -> bool:
+        """Every episode has a recorded load, so the auxiliary contact head has targets."""
+        return all(c.contact is not None for c in self.caches)
 
     def __len__(self) -> int:
         return len(self.windows)
@@ -568,10 +594,12 @@ class WindowDataset(torch.utils.data.Dataset):
             inputs[m] = SharedFrames(frames, torch.from_numpy(inv.reshape(local.shape)))
         labels = torch.from_numpy(np.array([self.caches[e].labels[k] for e, k in pairs]))
         actions = torch.from_numpy(np.stack([self.caches[e].actions[k] for e, k in pairs]))
-        pose = None
+        pose = contact = None
         if self.has_pose:
             pose = torch.from_numpy(np.stack([self.caches[e].pose[k] for e, k in pairs]))
-        return Batch(inputs, labels, actions, torch.from_numpy(ep), torch.from_numpy(tick), pose)
+        if self.has_contact:
+            contact = torch.from_numpy(np.array([self.caches[e].contact[k] for e, k in pairs], np.int64))
+        return Batch(inputs, labels, actions, torch.from_numpy(ep), torch.from_numpy(tick), pose, contact)
 
     def iter_batches(self, batch_size: int, *, shuffle: bool, seed: int = 0, epoch: int = 0,
                      augment: bool | None = None, frame_sharing: bool = True,

@@ -24,11 +24,19 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from mulsa_drake.geometry import PACKING_BASES
+
 TASKS = ("packing", "pouring")
 #: Number of action dimensions per task: packing (x, y, z), pouring (x, phi).
 ACTION_DIMS = {"packing": 3, "pouring": 2}
 #: Axis names of the action vector per task.
 ACTION_AXES = {"packing": ("x", "y", "z"), "pouring": ("x", "phi")}
+#: The conditions a task's contacts tell apart, the classes of the auxiliary contact head
+#: (``ModelConfig.aux_contact_head``): packing's bases;
+#: pouring has none (its cup is held throughout, nothing is met).
+CONTACT_CONDITIONS = {"packing": PACKING_BASES, "pouring": ()}
+#: N: a tick whose recorded load on the held object (``proprio["load"]``) exceeds this is in contact.
+CONTACT_LOAD = 0.5
 
 #: dataclass field -> LeRobot-style namespaced feature key.
 FEATURE_KEYS = {
@@ -91,8 +99,9 @@ class Episode:
         audio_rate: sample rate of ``audio`` in Hz (44100 by default).
         action_times: (K,) float64, the 10 Hz policy ticks.
         action: (K, d) int8 in {-1, 0, 1}; d = 3 packing (x, y, z), d = 2 pouring (x, phi).
-        proprio: optional extra arrays at ``action_times`` (e.g. ``"ee_pose"`` (K, 6) used by
-            the auxiliary pose head). Ignored otherwise.
+        proprio: optional extra arrays at ``action_times``: ``"ee_pose"`` (K, 6) for the
+            auxiliary pose head, ``"load"`` (K,) N, the norm of the force on the held object
+            (packing's ``privileged.force``), for the auxiliary contact head. Ignored otherwise.
         camera_source_wh: (W, H) px of the recorded camera frames (before a resize on load).
         plant_time_step: s, the recording's plant time step (None: unknown).
     """

@@ -54,7 +54,7 @@ from mulsa_drake.learning.dataset import (
     config_from_dict,
     parse_modalities,
 )
-from mulsa_drake.learning.episode import ACTION_DIMS, TASKS, class_to_action
+from mulsa_drake.learning.episode import ACTION_DIMS, CONTACT_CONDITIONS, TASKS, class_to_action
 
 METHODS = ("mulsa", "direct_concat", "du_lstm")
 TOKEN_MODES = ("per_frame", "per_modality")
@@ -91,6 +91,13 @@ class ModelConfig:
         head: "joint" (3^d classes) or "per_dim" (d three-way heads).
         aux_pose_head: auxiliary end-effector pose regression from the fused feature (p_WT and
             the tool axis z_T in World, standardised by the training set's mean/std).
+        aux_contact_head: in training only, a linear head on each modality's encoder predicts,
+            from that modality's newest observation, what the held object is touching
+            (``CONTACT_CONDITIONS[task]``: packing's base) at ticks in contact (recorded load
+            over ``CONTACT_LOAD``); cross-entropy averaged over the modalities, weighted by
+            ``TrainConfig.aux_contact_weight``. Each encoder must then carry whatever its
+            modality tells of the contact, where the action loss alone asks it only at the
+            few ticks that decide a response. Packing only. The heads do not feed the action.
         coord_conv: append two coordinate channels (x, y in [-1, 1]) to image inputs.
         lstm_hidden: LSTM hidden size (du_lstm).
         vision_hw, tactile_hw, audio_hw: (H, W) of one observation fed to the model.
@@ -114,6 +121,7 @@ class ModelConfig:
     attention_average_heads: bool = False
     head: str = "joint"
     aux_pose_head: bool = False
+    aux_contact_head: bool = False
     coord_conv: bool = False
     lstm_hidden: int = 256
     vision_hw: tuple[int, int] = (96, 128)
@@ -155,6 +163,9 @@ class ModelConfig:
                              f"{self.num_heads}")
         if not 0 <= self.dropout < 1:
             raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
+        if self.aux_contact_head and not CONTACT_CONDITIONS[self.task]:
+            raise ValueError(f"aux_contact_head: task {self.task!r} has no contact conditions "
+                             f"(tasks with some: {[t for t, c in CONTACT_CONDITIONS.items() if c]})")
 
     @property
     def action_dims(self) -> int:
@@ -402,12 +413,15 @@ class PolicyOutput:
     """logits: (B, 3^d) joint or (B, d, 3) per_dim; attention: (B, heads, T, T) (or
     (B, T, T) if averaged; rows are queries, columns keys) for mulsa, else None;
     pose: (B, 6) with the auxiliary head (in the target's units: p_WT in m, z_T in World),
-    else None; pose_std: (6,) the training set's pose std, which scales the pose loss."""
+    else None; pose_std: (6,) the training set's pose std, which scales the pose loss;
+    contact_logits: (B, M, len(CONTACT_CONDITIONS[task])) per modality with the auxiliary
+    contact head, else None."""
 
     logits: torch.Tensor
     attention: torch.Tensor | None = None
     pose: torch.Tensor | None = None
     pose_std: torch.Tensor | None = None
+    contact_logits: torch.Tensor | None = None
 
     def __iter__(self):  # allows ``logits, attention = model(x)[:2]``-style unpacking
         return iter((self.logits, self.attention))
@@ -466,6 +480,10 @@ class PolicyNet(nn.Module):
         if self.pose_head is not None:  # the head predicts the standardised pose
             self.register_buffer("pose_mean", torch.zeros(6))
             self.register_buffer("pose_std", torch.ones(6))
+        self.contact_heads = None
+        if c.aux_contact_head:
+            k = len(CONTACT_CONDITIONS[c.task])
+            self.contact_heads = nn.ModuleDict({m: nn.Linear(D, k) for m in c.modalities})
 
     # -------------------------------------------------------------- normalisation
     def set_normalization(self, stats: Mapping[str, Mapping[str, list[float]]]) -> None:
@@ -577,6 +595,9 @@ class PolicyNet(nn.Module):
     def fuse(self, feats: Mapping[str, torch.Tensor]) -> PolicyOutput:
         """Fusion + heads from per-modality features (B, N, D)."""
         c = self.config
+        contact = None
+        if self.contact_heads is not None and self.training:
+            contact = torch.stack([self.contact_heads[m](feats[m][:, -1]) for m in c.modalities], 1)
         xs = self.drop_history(self.drop_modalities([feats[m] for m in c.modalities]))
         b = xs[0].shape[0]
         attn = None
@@ -599,9 +620,9 @@ class PolicyNet(nn.Module):
         if c.head == "per_dim":
             logits = logits.view(b, c.action_dims, 3)
         if self.pose_head is None:
-            return PolicyOutput(logits, attn)
+            return PolicyOutput(logits, attn, contact_logits=contact)
         pose = self.pose_head(fused) * self.pose_std + self.pose_mean
-        return PolicyOutput(logits, attn, pose, self.pose_std)
+        return PolicyOutput(logits, attn, pose, self.pose_std, contact)
 
     def forward(self, inputs: Mapping[str, torch.Tensor | SharedFrames]) -> PolicyOutput:
         return self.fuse(self.encode_inputs(inputs))
@@ -646,7 +667,8 @@ def class_weights_from_counts(counts, head: str = "joint", action_dims: int | No
 
 def policy_loss(out: PolicyOutput, labels: torch.Tensor, actions: torch.Tensor, *,
                 class_weights: torch.Tensor | None = None, pose: torch.Tensor | None = None,
-                aux_pose_weight: float = 1.0, sample_weights: torch.Tensor | None = None
+                aux_pose_weight: float = 1.0, sample_weights: torch.Tensor | None = None,
+                contact: torch.Tensor | None = None, aux_contact_weight: float = 1.0
                 ) -> tuple[torch.Tensor, torch.Tensor]:
     """(loss, number of windows whose full action was predicted correctly).
 
@@ -654,6 +676,9 @@ def policy_loss(out: PolicyOutput, labels: torch.Tensor, actions: torch.Tensor, 
     (``per_dim``); plus ``aux_pose_weight`` * MSE of the pose head if present, in units of
     the training set's pose std (each of the 6 components weighs alike).
     ``sample_weights`` (B,) weight each window's cross-entropy (weighted mean; None: all 1).
+    With contact logits (the auxiliary contact head, training mode), plus
+    ``aux_contact_weight`` * their cross-entropy against ``contact`` (B,) over the windows
+    with a target (>= 0), averaged over windows and modalities.
     """
     def ce(logits, target, weight):
         if sample_weights is None:
@@ -676,6 +701,15 @@ def policy_loss(out: PolicyOutput, labels: torch.Tensor, actions: torch.Tensor, 
                              "targets (episodes need proprio['ee_pose'])")
         scale = out.pose_std if out.pose_std is not None else 1.0
         loss = loss + aux_pose_weight * F.mse_loss(out.pose / scale, pose / scale)
+    if out.contact_logits is not None:
+        if contact is None:
+            raise ValueError("model has an auxiliary contact head but the batch has no contact "
+                             "targets (episodes need proprio['load'])")
+        hit = contact >= 0
+        if bool(hit.any()):
+            lg = out.contact_logits[hit]  # (b, M, K)
+            tgt = contact[hit].repeat_interleave(lg.shape[1])
+            loss = loss + aux_contact_weight * F.cross_entropy(lg.flatten(0, 1), tgt)
     correct = (out.class_index() == labels).sum()
     return loss, correct
 

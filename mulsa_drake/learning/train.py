@@ -78,6 +78,8 @@ class TrainConfig:
         frame_sharing: frame-shared batches (each distinct frame encoded once per batch).
         chunk_len: run length of the frame-sharing sampler.
         aux_pose_weight: weight of the auxiliary pose MSE (if ``model.aux_pose_head``).
+        aux_contact_weight: weight of the auxiliary contact cross-entropy (if
+            ``model.aux_contact_head``).
         keyframe_weight: loss weight of the windows at the demonstrator's decisions
             (:func:`~mulsa_drake.learning.dataset.keyframe_mask`: an action axis changes
             and is held ``keyframe_hold`` ticks; that tick and ``keyframe_span`` - 1 after
@@ -105,6 +107,7 @@ class TrainConfig:
     frame_sharing: bool = True
     chunk_len: int = 16
     aux_pose_weight: float = 1.0
+    aux_contact_weight: float = 1.0
     keyframe_weight: float = 1.0
     keyframe_hold: int = 5
     keyframe_span: int = 3
@@ -123,6 +126,9 @@ class TrainConfig:
             raise ValueError(f"lr must be positive, got {self.lr}")
         if not self.keyframe_weight > 0:
             raise ValueError(f"keyframe_weight must be > 0 (1: off), got {self.keyframe_weight}")
+        for name in ("aux_pose_weight", "aux_contact_weight"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not 0 <= self.val_fraction < 1:
             raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
         if self.num_threads is not None and self.num_threads < 1:
@@ -375,6 +381,9 @@ def _train(config: TrainConfig, data, out: Path, resume: bool, overwrite: bool,
     train_ds, val_ds = split_by_episode(ds, config.val_fraction, config.seed)
     if mcfg.aux_pose_head and not train_ds.has_pose:
         raise ValueError("aux_pose_head needs proprio['ee_pose'] in every episode")
+    if mcfg.aux_contact_head and not train_ds.has_contact:
+        raise ValueError("aux_contact_head needs the load on the held object (proprio['load'], "
+                         "the recorded privileged.force of packing demonstrations) in every episode")
     tcfg_dict = config.to_dict()
     last = out / "last"
     resuming = (out / "last.json").exists()
@@ -455,7 +464,8 @@ def _train(config: TrainConfig, data, out: Path, resume: bool, overwrite: bool,
                                                                           b.tick_index.tolist())]))
                 sw = sw.to(device)
             loss, c = policy_loss(out_b, b.labels, b.actions, class_weights=cw, pose=b.pose,
-                                  aux_pose_weight=config.aux_pose_weight, sample_weights=sw)
+                                  aux_pose_weight=config.aux_pose_weight, sample_weights=sw,
+                                  contact=b.contact, aux_contact_weight=config.aux_contact_weight)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             if config.grad_clip_norm:
