@@ -155,7 +155,11 @@ class PackingParams:
     time_limit: float = 40.0  # s of simulated time
     force_limit: float = 25.0  # N on the held object from the scene: "excessive force"
     slip_limit: float = 0.012  # m the object may slide in the grasp before it counts as lost
-    tilt_limit_deg: float = 10.0  # the object tilted further in the grasp: knocked askew, a failure
+    # The object tilted further in the grasp: knocked askew, a failure. The expert tilts the peg
+    # by at most 2.6 deg (pushing through the sponge; 0.3 deg on the flat bumps; 40
+    # demonstrations, docs/reproduce.md session 25); pushing on a rigid bump turns it further
+    # (10 deg until session 25, which let a blind 20 N push tip the peg off a shelf's edge).
+    tilt_limit_deg: float = 5.0
 
     def validate(self) -> None:
         if self.base not in g.PACKING_BASES:

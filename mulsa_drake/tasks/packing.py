@@ -5,7 +5,7 @@ object). The pocket is 80 x 80 mm; a bump sits 20-40 mm below the rim and blocks
 the straight way down, each base in its own way (see ``mulsa_drake.geometry``):
 
 * ``hard_slanted``: a rigid 45 deg slope across the centre, a gap behind it (+x).
-  Pushing on tilts the peg in the grasp past the limit (at 6-8 N, about 5 s after
+  Pushing on tilts the peg in the grasp past the limit (at 6-8 N, seconds after
   the touch: the slope deflects the compliant arm +x, so the load grows by only
   ~0.2 N a tick); the response is to slide +x down the slope under a light load
   until the peg drops past its end, and insert.
@@ -29,7 +29,7 @@ from the camera once the peg is inside.
 
 Actions: (x, y, z) in {-1, 0, 1}^3, 0.5 mm per 10 Hz tick by default.
 Success: the peg tip at least ``INSERTION_DEPTH`` below the rim inside the pocket.
-Failure: excessive force on the peg, the peg slipping or tilting (> 10 deg) in the
+Failure: excessive force on the peg, the peg slipping or tilting (> 5 deg) in the
 grasp, or timeout.
 """
 
@@ -282,6 +282,10 @@ ALIGN_NOISE = 0.004  # m: the expert's alignment-target variation on the printed
 # (below geometry.FLAT_SHELF_EDGE, so a flat shelf always carries an off-axis crescent)
 REAL_ALIGN_NOISE = 0.0008  # m: in the real-object box
 ALIGN_TOLERANCE = 0.001  # m per axis: the expert's alignment dead band
+# Per contact: the response starts a wrong lateral way (DART). Off since session 25: the 3-tick
+# wrong starts taught the learned policies to alternate between the two shelves' responses
+# (a move the other way follows every move one way: docs/reproduce.md); 0.3 before.
+RESPONSE_NOISE_PROB = 0.0
 RESPONSE_NOISE_TICKS = 3  # ticks a perturbed response goes the wrong way (or (low, high))
 HESITATION_PROB = 0.5  # per contact: the response starts after a pause (executed still, labelled)
 HESITATION_TICKS = (3, 8)  # ticks of such a pause, drawn uniformly
@@ -321,16 +325,18 @@ class ScriptedPackingPolicy(LeafSystem):
     replaced by a random one during alignment and insertion. The wide alignment
     variation puts the contact at many places in the camera's view, so a policy must
     take the response from touch and sound rather than from where the object is seen.
-    With probability ``response_noise_prob`` per contact the first ticks of the response
-    go a wrong lateral way, then the response goes on: the recovery a policy needs when it
-    starts the wrong way. ``wrong_way="any"`` (default) one of the four directions, drawn
-    uniformly (the response's own among them: then the start is not wrong); ``"-x"``,
-    ``"+x"``, ``"-y"`` or ``"+y"`` that direction on every base (with the response, a fixed
-    path that needs no touch); ``"confusable"`` the way of the response to the base this one is mistaken
-    for (``CONFUSABLE_BASE``: -y on the back shelf, -x on the left one, none on the hard
-    slope, +x on the sponge), the mistake the learned policies make (with ``"any"`` only a
-    quarter of a flat bump's wrong starts go the other flat's way). Session 19 measured it
-    on one set of demonstrations: no better than ``"any"`` (docs/reproduce.md).
+    With probability ``response_noise_prob`` per contact (default 0, off) the first ticks of
+    the response go a wrong lateral way, then the response goes on: the recovery a policy
+    needs when it starts the wrong way (the default was 0.3 until session 25; such starts
+    taught the policies to alternate between the shelves' responses).
+    ``wrong_way="any"`` (default) one of the four directions, drawn uniformly (the
+    response's own among them: then the start is not wrong); ``"-x"``, ``"+x"``, ``"-y"`` or
+    ``"+y"`` that direction on every base (with the response, a fixed path that needs no
+    touch); ``"confusable"`` the way of the response to the base this one is mistaken for
+    (``CONFUSABLE_BASE``: -y on the back shelf, -x on the left one, none on the hard slope,
+    +x on the sponge), the mistake the learned policies make (with ``"any"`` only a quarter
+    of a flat bump's wrong starts go the other flat's way). Session 19 measured it on one
+    set of demonstrations: no better than ``"any"`` (docs/reproduce.md).
     ``response_noise_ticks`` is how many: a whole number (default 3), or (low, high) drawn
     uniformly per perturbation. Longer wrong starts (3-15 ticks, session 15) taught the
     vision-only policy a search (try a way, switch when the peg does not drop, seen in the
@@ -355,7 +361,7 @@ class ScriptedPackingPolicy(LeafSystem):
     def __init__(self, scene: PackingScene, *, response: str | None = None, react: bool = True,
                  rate_hz: float = 10.0, step: float = 5e-4, contact_threshold: float = 2.0,
                  shift: float | None = None, align_noise: float | None = None, noise_prob: float = 0.05,
-                 response_noise_prob: float = 0.3,
+                 response_noise_prob: float = RESPONSE_NOISE_PROB,
                  response_noise_ticks: int | tuple[int, int] = RESPONSE_NOISE_TICKS,
                  wrong_way: str = "any",
                  hesitation_prob: float = HESITATION_PROB,
