@@ -158,7 +158,7 @@ class PackingParams:
     # The object tilted further in the grasp: knocked askew, a failure. The expert tilts the peg
     # by at most 2.6 deg (pushing through the sponge; 0.3 deg on the flat bumps; 40
     # demonstrations, docs/reproduce.md session 25); pushing on a rigid bump turns it further
-    # (10 deg until session 25, which let a blind 20 N push tip the peg off a shelf's edge).
+    # (10 deg until session 25, which let a blind 21 N push tip the peg off a shelf's edge).
     tilt_limit_deg: float = 5.0
 
     def validate(self) -> None:

@@ -6,6 +6,7 @@ import torch
 import torch.nn.functional as F
 
 from mulsa_drake.learning.dataset import SharedFrames, WindowDataset
+from mulsa_drake.learning.episode import CONTACT_CONDITIONS
 from mulsa_drake.learning.models import (
     ModelConfig,
     PolicyOutput,
@@ -56,7 +57,8 @@ def expected_params(cfg: ModelConfig) -> int:
     if cfg.aux_pose_head:
         total += fused * 256 + 256 + 256 * 6 + 6
     if cfg.aux_contact_head:  # one linear head per modality over the task's contact conditions
-        total += M * (D * 5 + 5)
+        k = len(CONTACT_CONDITIONS[cfg.task])
+        total += M * (D * k + k)
     return total
 
 
@@ -392,7 +394,7 @@ def _felt_condition_episodes(n_per_condition: int = 3, contact_from_s: float = 1
 
 def test_contact_targets_name_the_base_only_while_the_object_touches():
     from mulsa_drake.learning.dataset import contact_targets
-    from mulsa_drake.learning.episode import CONTACT_CONDITIONS, CONTACT_LOAD
+    from mulsa_drake.learning.episode import CONTACT_LOAD
 
     load = np.array([0.0, CONTACT_LOAD, CONTACT_LOAD + 0.01, 4.0, 0.2])
     k = CONTACT_CONDITIONS["packing"].index("left_flat")
