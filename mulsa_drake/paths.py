@@ -8,9 +8,22 @@ from pathlib import Path
 MODELS_PACKAGE = "mulsa_drake_models"
 
 
+def _source_checkout_models() -> Path | None:
+    """The checkout's top-level `models/` when this package was imported from a source tree
+    (the folder holding `mulsa_drake/` and `models/`), else None."""
+    candidate = Path(__file__).resolve().parent.parent / "models"
+    xml = candidate / "package.xml"
+    if xml.is_file() and f"<name>{MODELS_PACKAGE}</name>" in xml.read_text():
+        return candidate
+    return None
+
+
 def models_dir() -> Path:
-    """The installed `models/` folder (works for editable and regular installs)."""
-    return Path(str(resources.files("mulsa_drake.models")))
+    """The `models/` folder that belongs to the imported `mulsa_drake`: the source checkout's
+    own when the package was imported from one (an editable install, or another checkout on
+    PYTHONPATH, whose models the import system would otherwise take from the checkout the
+    editable install points at), else the installed package data."""
+    return _source_checkout_models() or Path(str(resources.files("mulsa_drake.models")))
 
 
 def add_model_packages(package_map) -> None:

@@ -1,6 +1,10 @@
 """The shipped models: generated from mulsa_drake.geometry, parse offline, match the Panda data."""
 
 import math
+import shutil
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -8,6 +12,7 @@ from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import MultibodyPlant
 
+import mulsa_drake
 from mulsa_drake import geometry as g
 from mulsa_drake import modelgen
 from mulsa_drake.paths import add_model_packages, model_url, models_dir
@@ -173,3 +178,20 @@ def test_camera_meshes_render_like_the_primitives(task, base):
     d = np.abs(meshes - prims)
     assert d.mean() < 0.3 and (d.max(-1) > 10).mean() < 0.003, (d.mean(), (d.max(-1) > 10).mean())
     assert meshes.std() > 10  # the scene is in view, not a blank frame
+
+
+def test_models_dir_belongs_to_the_checkout_the_package_was_imported_from(tmp_path):
+    """Another checkout on PYTHONPATH reads its own models, not the editable install's:
+    with the installed package data taken first, a model edited and regenerated in a second
+    checkout was silently simulated from the first checkout's files."""
+    src = Path(mulsa_drake.__file__).resolve().parent
+    (tmp_path / "mulsa_drake").mkdir()
+    for name in ("__init__.py", "paths.py"):
+        shutil.copy(src / name, tmp_path / "mulsa_drake" / name)
+    (tmp_path / "models").mkdir()
+    shutil.copy(models_dir() / "package.xml", tmp_path / "models" / "package.xml")
+    out = subprocess.run([sys.executable, "-c", "from mulsa_drake.paths import models_dir; print(models_dir())"],
+                         cwd=tmp_path, env={"PYTHONPATH": str(tmp_path), "PATH": "/usr/bin:/bin"},
+                         capture_output=True, text=True, check=True).stdout.strip()
+    assert Path(out) == tmp_path / "models"
+    assert models_dir() == src.parent / "models"  # this checkout's own
