@@ -29,8 +29,9 @@ import numpy as np
 from pydrake.math import RollPitchYaw, RotationMatrix
 
 from mulsa_drake import geometry as g
+from mulsa_drake.paths import SOURCE_MODELS_DIR
 
-MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
+MODELS_DIR = SOURCE_MODELS_DIR
 
 _WHITE = "0.93 0.93 0.93 1"
 _DARK = "0.25 0.25 0.27 1"

@@ -6,15 +6,16 @@ from importlib import resources
 from pathlib import Path
 
 MODELS_PACKAGE = "mulsa_drake_models"
+SOURCE_MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
+"""A source checkout's top-level `models/` (where `python -m mulsa_drake.modelgen` writes)."""
 
 
 def _source_checkout_models() -> Path | None:
     """The checkout's top-level `models/` when this package was imported from a source tree
     (the folder holding `mulsa_drake/` and `models/`), else None."""
-    candidate = Path(__file__).resolve().parent.parent / "models"
-    xml = candidate / "package.xml"
+    xml = SOURCE_MODELS_DIR / "package.xml"
     if xml.is_file() and f"<name>{MODELS_PACKAGE}</name>" in xml.read_text():
-        return candidate
+        return SOURCE_MODELS_DIR
     return None
 
 
