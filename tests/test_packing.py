@@ -262,21 +262,46 @@ def test_blind_straight_down_policy(base, should_pass, packing_scenario_factory)
 
 
 def test_real_objects_expert_avoids_the_hard_and_squeezes_the_soft(packing_scenario_factory):
-    """In the crowded box the glass meets the hard plastic plate first (back off, move
-    away) and then squeezes the soft stuffed toy: the load it feels at the end is the toy's."""
-    loop = _loop(packing_scenario_factory("real_objects"), packing.make_expert)
-    touched = []
+    """In the crowded box the glass meets the hard plastic plate first (move away from it)
+    and then squeezes the soft stuffed toy: the load it feels at the end is the toy's.
+    The expert feels its way off the plate (``hard_avoid="slide"``): the glass stays on it
+    under the light load through the lateral manoeuvre, so touch and sound carry the
+    manoeuvre and its end (the glass dropping off the plate's edge) as on the printed bases.
+    The old back-off-and-shift moved 20 mm (4 s, longer than the policies' 3 s window)
+    out of contact, and the learned policies did not know where to stop."""
+    scenario = packing_scenario_factory("real_objects")
+    contact_share = {}
+    for mode in ("slide", "back_off"):
+        loop = _loop(scenario, lambda st, mode=mode: packing.make_expert(st, hard_avoid=mode))
+        out, force, phases = _run_logging_load_and_phase(loop, SEEDS[2])
+        assert out.success, (mode, out)
+        mem = loop.policy.GetMyContextFromRoot(loop.context).get_abstract_state(0).get_value()
+        assert mem["avoided"] == ("plastic_plate",)
+        assert out.info["tip_offset_xy"][1] < -0.015  # moved to the -y side, away from the plate
+        assert force.max() < loop.task.params.force_limit
+        lateral = np.isin(phases, (packing.SLIDE, packing.SHIFT))
+        assert lateral.sum() * scenario.packing.step >= 0.015  # the way off the plate, m
+        contact_share[mode] = float(np.mean(force[lateral] > 0.05))
+    assert contact_share["slide"] >= 0.8, contact_share
+    assert contact_share["back_off"] <= 0.1, contact_share
+
+
+def _run_logging_load_and_phase(loop, seed):
+    """One episode; the felt load (N) and the expert's phase at every tick."""
+    rows = []
 
     def tick(ctx):
-        m = loop.task.measure(loop.station, ctx)
-        touched.append((ctx.get_time(), m["force"], m["depth"]))
+        mem = loop.policy.GetMyContextFromRoot(ctx).get_abstract_state(0).get_value()
+        rows.append((loop.task.measure(loop.station, ctx)["force"], mem["phase"]))
 
-    out = loop.run(SEEDS[2], on_tick=tick)
-    assert out.success
-    mem = loop.policy.GetMyContextFromRoot(loop.context).get_abstract_state(0).get_value()
-    assert mem["avoided"] == ("plastic_plate",)
-    assert out.info["tip_offset_xy"][1] < -0.015  # moved to the -y side, away from the plate
-    assert max(f for _, f, _ in touched) < loop.task.params.force_limit
+    out = loop.run(seed, on_tick=tick)
+    return out, np.array([f for f, _ in rows]), np.array([p for _, p in rows])
+
+
+def test_unknown_hard_avoid_mode_is_refused(packing_scenario_factory):
+    st = build_station(packing_scenario_factory("real_objects"))
+    with pytest.raises(ValueError, match="unknown hard_avoid 'jump'; allowed: slide, back_off"):
+        packing.make_expert(st, hard_avoid="jump")
 
 
 def test_run_packing_json_contract():

@@ -267,6 +267,7 @@ EXPERT_RESPONSE = {
 _SHIFT = {"avoid_back": (1, 0), "avoid_front": (-1, 0), "avoid_right": (0, -1), "avoid_front_right": (-1, -1)}
 
 ALIGN, DESCEND, BACK_OFF, SHIFT, INSERT, SLIDE = range(6)
+HARD_AVOID_MODES = ("slide", "back_off")  # by_contact's way past a hard object
 # Lateral directions of a perturbed response, by name (``wrong_way`` may name one: a wrong
 # start that way on every base, a fixed path that needs no touch, e.g.
 # benchmarks/bench_flat_escapes.py).
@@ -310,9 +311,13 @@ class ScriptedPackingPolicy(LeafSystem):
       object slid off the bump's edge); a new contact while inserting resumes the
       slide, at most ``max_slide`` m in all;
     * ``by_contact`` (the real-object box) looks at what was touched: a hard
-      object is avoided (back off 2 mm, shift ``shift``, insert) in the direction
-      that leads away from it, a soft one is squeezed, and this repeats at every
-      new hard contact.
+      object is avoided in the direction that leads away from it, a soft one is
+      squeezed. With ``hard_avoid="slide"`` (default) the avoidance feels its way as
+      the ``avoid_*`` responses do (slide under the light load until the contact is
+      lost, then insert; touching a hard object already avoided resumes the slide);
+      with ``"back_off"`` it backs off 2 mm, shifts ``shift`` without contact and
+      inserts (the expert until session 27: the 4 s shift outlasted the policies' 3 s
+      window, docs/reproduce.md). Either repeats at every new hard contact.
 
     ``response=None`` picks the expert's response for the base (the expert knows
     the base, as the paper's demonstrators did), and ``react=False`` ignores
@@ -368,7 +373,8 @@ class ScriptedPackingPolicy(LeafSystem):
                  hesitation_ticks: int | tuple[int, int] = HESITATION_TICKS,
                  align_tolerance: float = ALIGN_TOLERANCE,
                  approach_clearance: float = 0.008, slide_load: tuple[float, float] = (1.0, 5.0),
-                 release_ticks: int = 3, max_slide: float = 0.040, scene_graph=None, plant=None):
+                 release_ticks: int = 3, max_slide: float = 0.040, hard_avoid: str = "slide",
+                 scene_graph=None, plant=None):
         super().__init__()
         if response is None:
             if scene.base_name not in EXPERT_RESPONSE:
@@ -380,7 +386,10 @@ class ScriptedPackingPolicy(LeafSystem):
             shift = g.REAL_RESPONSE_SHIFT if scene.base_name == "real_objects" else g.RESPONSE_SHIFT
         if not 0.0 <= slide_load[0] < slide_load[1]:
             raise ValueError(f"slide_load must be (low, high) with 0 <= low < high N, got {slide_load}")
+        if hard_avoid not in HARD_AVOID_MODES:
+            raise ValueError(f"unknown hard_avoid {hard_avoid!r}; allowed: {', '.join(HARD_AVOID_MODES)}")
         self.response = response
+        self._hard_avoid = hard_avoid
         self._react = react
         self._step = step
         self._threshold = contact_threshold
@@ -455,7 +464,11 @@ class ScriptedPackingPolicy(LeafSystem):
         if self.response != "by_contact":
             return self.response, _SHIFT.get(self.response, (0, 0))
         hard = self._touched_hard(context)
-        if hard is None or hard in mem["avoided"]:
+        if hard is None:
+            return "push", (0, 0)
+        if hard in mem["avoided"]:
+            if self._hard_avoid == "slide" and mem["slid"] < self._max_slide_ticks:
+                return "avoid", g.REAL_AVOID_DIRECTION[hard]  # still on it: slide on
             return "push", (0, 0)
         mem["avoided"] = tuple(mem["avoided"]) + (hard,)
         return "avoid", g.REAL_AVOID_DIRECTION[hard]
@@ -501,7 +514,7 @@ class ScriptedPackingPolicy(LeafSystem):
                 kind, direction = self._contact_response(context, mem)
                 if kind == "push":
                     phase = INSERT
-                elif sliding:
+                elif sliding or self._hard_avoid == "slide":
                     phase, mem["count"], mem["shift_dir"] = SLIDE, 0, tuple(direction)
                 else:
                     phase, mem["count"], mem["shift_dir"] = BACK_OFF, 0, tuple(direction)
