@@ -185,8 +185,9 @@ def bump_boxes(base: str) -> list[Box]:
 # in its middle: a plastic plate (hard) lying on a stack over the left part of the
 # slot, a stuffed toy (soft) filling the right part below the plate's level, a thin
 # metal board (hard) standing behind the slot, and a towel (soft) on the floor.
-# A glass at the slot centre first meets the plate: a person backs off and moves
-# away from it (-y), meets the toy, squeezes it, and reaches the insertion depth.
+# A glass at the slot centre first meets the plate: a person slides it away from the
+# plate (-y) until it drops off the plate's edge, meets the toy, squeezes it, and
+# reaches the insertion depth.
 GLASS_RADIUS = 0.030
 GLASS_HEIGHT = 0.100
 GLASS_MASS = 0.150
