@@ -912,7 +912,9 @@ def write_report(out: Path, preset: ReproducePreset, report: ReproduceReport) ->
              + f". drake {version('drake')}, torch {version('torch')}.", "",
              "Packing trials: every method first aligns with the scripted visual alignment (the "
              "paper's A+T protocol), then its learned policy takes over for the contact and the "
-             "insertion." if preset.packing_alignment == "scripted" else
+             "insertion" + ("; Table 2's real-object trials keep the paper's protocol: each method "
+                            "aligns with its own learned policy." if preset.real_objects else ".")
+             if preset.packing_alignment == "scripted" else
              "Packing trials: each method aligns with its own learned policy (A+T, without vision, "
              "with the scripted visual alignment, as in the paper).", "",
              "Pouring trials: the scripted expert's aiming rule keeps the stream over the fixed cup "

@@ -48,6 +48,7 @@ def test_toy_reproduction_writes_the_report(toy_run):
     assert "## The paper's qualitative findings, checked" in text
     # The quick presets align every packing policy with the scripted visual alignment first.
     assert "every method first aligns with the scripted visual alignment" in text
+    assert "Table 2's real-object trials keep the paper's protocol" not in text  # no Table 2 here
     for m in ("mulsa_vat", "mulsa_v"):
         assert json.loads((out / "eval" / "packing" / m / "trials.json").read_text())["alignment"] == "scripted"
         assert json.loads((out / "eval" / "pouring" / m / "trials.json").read_text())["alignment"] == "none"
