@@ -90,6 +90,19 @@ def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float,
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
+def newcombe_interval(k1: int, n1: int, k2: int, n2: int, z: float = 1.959964) -> tuple[float, float]:
+    """95 % interval of the difference of two success rates, k1 / n1 - k2 / n2: Newcombe's
+    hybrid score interval (Stat. Med. 17, 1998, method 10), built from the two Wilson intervals.
+    Treats every trial as independent (trials pooled over training runs included)."""
+    if n1 <= 0 or n2 <= 0:
+        return float("nan"), float("nan")
+    p1, p2 = k1 / n1, k2 / n2
+    l1, u1 = wilson_interval(k1, n1, z)
+    l2, u2 = wilson_interval(k2, n2, z)
+    d = p1 - p2
+    return d - math.hypot(p1 - l1, u2 - p2), d + math.hypot(u1 - p1, p2 - l2)
+
+
 def method_label(meta: dict) -> str:
     cfg = meta["model_config"]
     name = METHOD_NAMES.get(cfg["method"], cfg["method"])

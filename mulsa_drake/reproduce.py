@@ -723,16 +723,20 @@ def check_findings(results: list[MethodResult]) -> list[tuple[str, bool | None, 
     if "mulsa_vat" in pk and len(pk) > 1:
         avg = {m: success_rate(r) for m, r in pk.items()}
         best = max(avg.values())
+        rival = max((m for m in avg if m != "mulsa_vat"), key=avg.get)
         out.append(("Packing: MulSA (V+A+T) has the best average success",
-                    bool(avg["mulsa_vat"] >= best), _fmt_rates(avg)))
+                    bool(avg["mulsa_vat"] >= best),
+                    f"{_fmt_rates(avg)}; {_gap(pk['mulsa_vat'], pk[rival])}"))
     if "mulsa_vat" in po and len(po) > 1:
         err = {m: float(np.mean(pouring_errors(r))) for m, r in po.items()}
         out.append(("Pouring: MulSA (V+A+T) has the lowest mean weight error",
                     bool(err["mulsa_vat"] <= min(err.values())), _fmt_err(err)))
     if "mulsa_v" in pk and len(pk) > 1:
         avg = {m: success_rate(r) for m, r in pk.items()}
+        rival = min((m for m in avg if m != "mulsa_v"), key=avg.get)
         out.append(("Packing: vision only (V) has the lowest average success",
-                    bool(avg["mulsa_v"] <= min(avg.values())), _fmt_rates(avg)))
+                    bool(avg["mulsa_v"] <= min(avg.values())),
+                    f"{_fmt_rates(avg)}; {_gap(pk[rival], pk['mulsa_v'])}"))
     if "mulsa_v" in po:
         signed = pouring_signed(po["mulsa_v"])
         mean = float(np.mean(signed)) if len(signed) else float("nan")
@@ -743,13 +747,33 @@ def check_findings(results: list[MethodResult]) -> list[tuple[str, bool | None, 
         per = {c: success_rate(pk["mulsa_vt"], [c]) for c in hs}
         out.append(("Packing: without audio (V+T) the hard and soft slanted bumps get confused "
                     "(V+T at least 0.25 below V+A+T on them)", bool(b - a >= 0.25),
-                    f"V+T {a:.2f} ({_fmt_rates(per)}) vs V+A+T {b:.2f} on hard/soft slanted"))
+                    f"V+T {a:.2f} ({_fmt_rates(per)}) vs V+A+T {b:.2f} on hard/soft slanted; "
+                    f"{_gap(pk['mulsa_vat'], pk['mulsa_vt'], hs)}"))
     if "mulsa_va" in pk and "mulsa_vat" in pk:
         a, b = success_rate(pk["mulsa_va"], flat), success_rate(pk["mulsa_vat"], flat)
         per = {c: success_rate(pk["mulsa_va"], [c]) for c in flat}
         out.append(("Packing: without touch (V+A) the flat bumps fail (V+A at least 0.25 below V+A+T on them)",
-                    bool(b - a >= 0.25), f"V+A {a:.2f} ({_fmt_rates(per)}) vs V+A+T {b:.2f} on back/left flat"))
+                    bool(b - a >= 0.25), f"V+A {a:.2f} ({_fmt_rates(per)}) vs V+A+T {b:.2f} on back/left flat; "
+                    f"{_gap(pk['mulsa_vat'], pk['mulsa_va'], flat)}"))
     return out
+
+
+def _gap(a: MethodResult, b: MethodResult, conditions=None) -> str:
+    """a's success rate minus b's (over ``conditions``, default all) with its 95 % Newcombe
+    interval, and whether the trials can tell the two apart (the interval excludes 0)."""
+    from mulsa_drake.evaluation import newcombe_interval
+
+    def count(r):
+        ts = [t for t in r.trials if conditions is None or t["condition"] in conditions]
+        return sum(bool(t["success"]) for t in ts), len(ts)
+
+    (k1, n1), (k2, n2) = count(a), count(b)
+    if not (n1 and n2):
+        return f"{LABELS.get(a.method, a.method)} - {LABELS.get(b.method, b.method)}: no trials"
+    lo, hi = newcombe_interval(k1, n1, k2, n2)
+    apart = "apart" if lo > 0 or hi < 0 else "not apart: the interval holds 0"
+    return (f"{LABELS.get(a.method, a.method)} - {LABELS.get(b.method, b.method)} = {k1 / n1 - k2 / n2:+.2f} "
+            f"[{lo:+.2f}, {hi:+.2f}] (95 % Newcombe; {apart})")
 
 
 def _fmt_rates(d: dict) -> str:

@@ -1,6 +1,7 @@
 """Closing the loop: FusionPolicySystem in the station, replay, and `mulsa evaluate`."""
 
 import json
+import math
 import subprocess
 import sys
 
@@ -13,7 +14,7 @@ from mulsa_drake.data.recorder import EpisodeRecorder, episode_attrs
 from mulsa_drake.data.store import Dataset
 from mulsa_drake.data.training import load_training_episodes
 from mulsa_drake.episodes import expert_for, task_for
-from mulsa_drake.evaluation import EvaluationError, check_task_supported, run_trial, wilson_interval
+from mulsa_drake.evaluation import EvaluationError, check_task_supported, newcombe_interval, run_trial, wilson_interval
 from mulsa_drake.learning import preprocess
 from mulsa_drake.learning.checkpoint import load_checkpoint, save_checkpoint
 from mulsa_drake.learning.dataset import WindowDataset
@@ -340,6 +341,16 @@ def test_evaluate_bad_input(ckpt, tmp_path):
         assert r.returncode == 2, (args, r.stderr)
         assert fragment in r.stderr and "Traceback" not in r.stderr, (args, r.stderr)
         assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_newcombe_interval_matches_the_published_examples():
+    """Newcombe (1998), Table II, method 10: the difference of two success rates."""
+    assert newcombe_interval(56, 70, 48, 80) == pytest.approx((0.0524, 0.3339), abs=1e-4)
+    assert newcombe_interval(9, 10, 3, 10) == pytest.approx((0.1705, 0.8090), abs=1e-4)
+    assert newcombe_interval(5, 56, 0, 29) == pytest.approx((-0.0381, 0.1926), abs=1e-4)
+    lo, hi = newcombe_interval(3, 10, 9, 10)  # swapped: the mirror image
+    assert (lo, hi) == pytest.approx((-0.8090, -0.1705), abs=1e-4)
+    assert all(math.isnan(v) for v in newcombe_interval(1, 0, 1, 2))
 
 
 def test_wilson_interval():

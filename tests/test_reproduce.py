@@ -177,11 +177,25 @@ def test_findings_follow_the_numbers():
                                          "metric": {"poured_g": p, "error_g": abs(p - 40)}}]) for m, p in pour.items()]
     found = check_findings(res)
     assert [h for _, h, _ in found] == [True, True, True, True, True, True]
+    # Each packing finding names its gap with the 95 % Newcombe interval: V+A+T 40/40 against
+    # V+T 30/40 overall (the best other), 20/20 against 10/20 on the slanted bumps.
+    ev = [e for _, _, e in found]
+    assert "MulSA (V+A+T) - MulSA (V+T) = +0.25 [+0.11, +0.40] (95 % Newcombe; apart)" in ev[0]
+    assert "MulSA (V+A+T) - MulSA (V+T) = +0.50 [+0.24, +0.70] (95 % Newcombe; apart)" in ev[4]
+    assert "MulSA (V+A+T) - MulSA (V+A) = +0.70 [+0.43, +0.85]" in ev[5]
     table = format_tables(res)
     assert "| MulSA (V+T) | 0.00 [0.00, 0.28] (0.00) | 1.00 [0.72, 1.00] (1.00) |" in table
     res[0] = MethodResult("packing", "mulsa_vat", _trials(dict(zip(bases, (0, 0, 0, 0), strict=True))))
-    found = dict((t, h) for t, h, _ in check_findings(res))
-    assert not found["Packing: MulSA (V+A+T) has the best average success"]
+    found = {t: (h, e) for t, h, e in check_findings(res)}
+    holds, evidence = found["Packing: MulSA (V+A+T) has the best average success"]
+    assert not holds and "MulSA (V+A+T) - MulSA (V+T) = -0.75 [-0.86, -0.57]" in evidence
+    # Within the trials' noise the evidence says so: one trial in ten apart.
+    res[0] = MethodResult("packing", "mulsa_vat", _trials(dict(zip(bases, (1, 1, 0.9, 1), strict=True))))
+    res[3] = MethodResult("packing", "mulsa_vt", _trials(dict(zip(bases, (1, 1, 1, 1), strict=True))))
+    holds, evidence = {t: (h, e) for t, h, e in check_findings(res)}[
+        "Packing: MulSA (V+A+T) has the best average success"]
+    assert not holds and "MulSA (V+A+T) - MulSA (V+T) = -0.03 [" in evidence, evidence
+    assert "not apart: the interval holds 0" in evidence, evidence
 
 
 def test_pouring_error_breakdown_separates_aiming_from_stopping():
