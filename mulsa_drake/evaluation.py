@@ -103,6 +103,27 @@ def newcombe_interval(k1: int, n1: int, k2: int, n2: int, z: float = 1.959964) -
     return d - math.hypot(p1 - l1, u2 - p2), d + math.hypot(u1 - p1, p2 - l2)
 
 
+def bootstrap_mean_interval(a, b=None, *, resamples: int = 10000, seed: int = 0,
+                            level: float = 0.95) -> tuple[float, float]:
+    """Percentile bootstrap interval (seeded, so deterministic) of mean(a), or of
+    mean(a) - mean(b) with each sample resampled on its own: for pouring errors (g), whose
+    few trials per method need no normality assumption. Empty input: (nan, nan)."""
+    if not 0.0 < level < 1.0:
+        raise ValueError(f"level must be in (0, 1), got {level}")
+    if resamples < 1:
+        raise ValueError(f"resamples must be >= 1, got {resamples}")
+    a = np.asarray(a, float)
+    b = None if b is None else np.asarray(b, float)
+    if a.size == 0 or (b is not None and b.size == 0):
+        return float("nan"), float("nan")
+    rng = np.random.default_rng(seed)
+    stat = a[rng.integers(0, a.size, (resamples, a.size))].mean(axis=1)
+    if b is not None:
+        stat = stat - b[rng.integers(0, b.size, (resamples, b.size))].mean(axis=1)
+    lo, hi = np.quantile(stat, [(1 - level) / 2, (1 + level) / 2])
+    return float(lo), float(hi)
+
+
 def method_label(meta: dict) -> str:
     cfg = meta["model_config"]
     name = METHOD_NAMES.get(cfg["method"], cfg["method"])

@@ -729,8 +729,10 @@ def check_findings(results: list[MethodResult]) -> list[tuple[str, bool | None, 
                     f"{_fmt_rates(avg)}; {_gap(pk['mulsa_vat'], pk[rival])}"))
     if "mulsa_vat" in po and len(po) > 1:
         err = {m: float(np.mean(pouring_errors(r))) for m, r in po.items()}
+        rival = min((m for m in err if m != "mulsa_vat"), key=err.get)
         out.append(("Pouring: MulSA (V+A+T) has the lowest mean weight error",
-                    bool(err["mulsa_vat"] <= min(err.values())), _fmt_err(err)))
+                    bool(err["mulsa_vat"] <= min(err.values())),
+                    f"{_fmt_err(err)}; {_error_gap(po['mulsa_vat'], po[rival])}"))
     if "mulsa_v" in pk and len(pk) > 1:
         avg = {m: success_rate(r) for m, r in pk.items()}
         rival = min((m for m in avg if m != "mulsa_v"), key=avg.get)
@@ -738,10 +740,14 @@ def check_findings(results: list[MethodResult]) -> list[tuple[str, bool | None, 
                     bool(avg["mulsa_v"] <= min(avg.values())),
                     f"{_fmt_rates(avg)}; {_gap(pk[rival], pk['mulsa_v'])}"))
     if "mulsa_v" in po:
+        from mulsa_drake.evaluation import bootstrap_mean_interval
+
         signed = pouring_signed(po["mulsa_v"])
         mean = float(np.mean(signed)) if len(signed) else float("nan")
+        lo, hi = bootstrap_mean_interval(signed)
         out.append(("Pouring: vision only (V) pours far too much (mean poured - 40 g > 10 g)",
-                    bool(mean > 10.0), f"V: mean poured - 40 g = {mean:+.1f} g"))
+                    bool(mean > 10.0),
+                    f"V: mean poured - 40 g = {mean:+.1f} g [{lo:+.1f}, {hi:+.1f}] (95 % bootstrap)"))
     if "mulsa_vt" in pk and "mulsa_vat" in pk:
         a, b = success_rate(pk["mulsa_vt"], hs), success_rate(pk["mulsa_vat"], hs)
         per = {c: success_rate(pk["mulsa_vt"], [c]) for c in hs}
@@ -756,6 +762,20 @@ def check_findings(results: list[MethodResult]) -> list[tuple[str, bool | None, 
                     bool(b - a >= 0.25), f"V+A {a:.2f} ({_fmt_rates(per)}) vs V+A+T {b:.2f} on back/left flat; "
                     f"{_gap(pk['mulsa_vat'], pk['mulsa_va'], flat)}"))
     return out
+
+
+def _error_gap(a: MethodResult, b: MethodResult) -> str:
+    """a's mean pouring error minus b's (g) with its 95 % bootstrap interval, and whether the
+    trials tell the two apart (the interval excludes 0)."""
+    from mulsa_drake.evaluation import bootstrap_mean_interval
+
+    ea, eb = pouring_errors(a), pouring_errors(b)
+    name = f"{LABELS.get(a.method, a.method)} - {LABELS.get(b.method, b.method)}"
+    if not (len(ea) and len(eb)):
+        return f"{name}: no trials"
+    lo, hi = bootstrap_mean_interval(ea, eb)
+    apart = "apart" if lo > 0 or hi < 0 else "not apart: the interval holds 0"
+    return f"{name} = {ea.mean() - eb.mean():+.2f} g [{lo:+.2f}, {hi:+.2f}] (95 % bootstrap; {apart})"
 
 
 def _gap(a: MethodResult, b: MethodResult, conditions=None) -> str:

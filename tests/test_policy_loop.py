@@ -14,7 +14,14 @@ from mulsa_drake.data.recorder import EpisodeRecorder, episode_attrs
 from mulsa_drake.data.store import Dataset
 from mulsa_drake.data.training import load_training_episodes
 from mulsa_drake.episodes import expert_for, task_for
-from mulsa_drake.evaluation import EvaluationError, check_task_supported, newcombe_interval, run_trial, wilson_interval
+from mulsa_drake.evaluation import (
+    EvaluationError,
+    bootstrap_mean_interval,
+    check_task_supported,
+    newcombe_interval,
+    run_trial,
+    wilson_interval,
+)
 from mulsa_drake.learning import preprocess
 from mulsa_drake.learning.checkpoint import load_checkpoint, save_checkpoint
 from mulsa_drake.learning.dataset import WindowDataset
@@ -351,6 +358,23 @@ def test_newcombe_interval_matches_the_published_examples():
     lo, hi = newcombe_interval(3, 10, 9, 10)  # swapped: the mirror image
     assert (lo, hi) == pytest.approx((-0.8090, -0.1705), abs=1e-4)
     assert all(math.isnan(v) for v in newcombe_interval(1, 0, 1, 2))
+
+
+def test_bootstrap_mean_interval_agrees_with_normal_theory_on_large_samples():
+    """Seeded, so the same call gives the same interval; on 400 and 300 normal draws it lies
+    within 0.02 of mean +- 1.96 standard errors (one sample, and a difference of two)."""
+    rng = np.random.default_rng(1)
+    x, y = rng.normal(5.0, 2.0, 400), rng.normal(3.0, 1.0, 300)
+    se_x = x.std(ddof=1) / np.sqrt(x.size)
+    se_d = np.sqrt(x.var(ddof=1) / x.size + y.var(ddof=1) / y.size)
+    d = x.mean() - y.mean()
+    assert bootstrap_mean_interval(x) == pytest.approx((x.mean() - 1.96 * se_x, x.mean() + 1.96 * se_x), abs=0.02)
+    assert bootstrap_mean_interval(x, y) == pytest.approx((d - 1.96 * se_d, d + 1.96 * se_d), abs=0.02)
+    assert bootstrap_mean_interval(x, y) == bootstrap_mean_interval(x, y)
+    assert bootstrap_mean_interval([2.0] * 5) == (2.0, 2.0)
+    assert all(math.isnan(v) for v in bootstrap_mean_interval([1.0], []))
+    with pytest.raises(ValueError, match="level must be in"):
+        bootstrap_mean_interval(x, level=95)
 
 
 def test_wilson_interval():

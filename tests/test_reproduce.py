@@ -183,6 +183,9 @@ def test_findings_follow_the_numbers():
     assert "MulSA (V+A+T) - MulSA (V+T) = +0.25 [+0.11, +0.40] (95 % Newcombe; apart)" in ev[0]
     assert "MulSA (V+A+T) - MulSA (V+T) = +0.50 [+0.24, +0.70] (95 % Newcombe; apart)" in ev[4]
     assert "MulSA (V+A+T) - MulSA (V+A) = +0.70 [+0.43, +0.85]" in ev[5]
+    # Pouring: one trial each, so the bootstrap intervals are points.
+    assert "MulSA (V+A+T) - MulSA (V) = -39.00 g [-39.00, -39.00] (95 % bootstrap; apart)" in ev[1]
+    assert "V: mean poured - 40 g = +40.0 g [+40.0, +40.0] (95 % bootstrap)" in ev[3]
     table = format_tables(res)
     assert "| MulSA (V+T) | 0.00 [0.00, 0.28] (0.00) | 1.00 [0.72, 1.00] (1.00) |" in table
     res[0] = MethodResult("packing", "mulsa_vat", _trials(dict(zip(bases, (0, 0, 0, 0), strict=True))))
