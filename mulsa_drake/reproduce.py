@@ -20,7 +20,7 @@ evaluation -> one report with our tables next to the paper's (``mulsa reproduce`
 Presets (:data:`PRESETS`): ``quick`` (this 2-core CPU machine, well under an hour: small
 conv encoders on 64 x 48 frames, few epochs, 20 pouring demonstrations, 3 trials per
 packing base and 2 per initial mass, no Table 2), ``cpu``
-(about 4.5 h here: the quick models, 20 packing demonstrations per base, 3 training seeds
+(about 5.5 h here: the quick models, 20 packing demonstrations per base, 3 training seeds
 per method, 10 trials, Table 2) and ``paper`` (the paper's model and training on a GPU, 10
 trials). The report says which preset made it. ``train_seeds`` > 1 trains each method that
 many times (seeds 0, 1, ...), evaluates every run on the same trials and pools them in the
@@ -213,7 +213,7 @@ PRESETS: dict[str, ReproducePreset] = {
         pouring_placement_jitter=0.02),
     "cpu": ReproducePreset(
         name="cpu",
-        description=("the quick study with solid statistics (about 4.5 h on 2 cores): the quick preset's "
+        description=("the quick study with solid statistics (about 5.5 h on 2 cores): the quick preset's "
                      "models, frames and protocols, 20 demonstrations per packing base (the paper has 10), "
                      "3 training runs per method (seeds 0-2, their trials "
                      "pooled), 10 closed-loop trials per packing base and per initial mass and per run, "
@@ -308,12 +308,16 @@ def seed_key(method: str, k: int) -> str:
 
 
 def _stored_preset_check(out: Path, preset: ReproducePreset, overwrite: bool) -> None:
+    """Refuse a results folder made with other settings. The ``description`` is prose (a
+    reworded one, e.g. a new time estimate, must not strand a half-finished study), so only
+    the settings are compared."""
     marker = out / "reproduce.json"
     want = json.loads(json.dumps(preset.to_dict()))
     if marker.is_file() and not overwrite:
-        have = json.loads(marker.read_text()).get("preset")
-        if have != want:
-            diff = sorted(k for k in set(have or {}) | set(want) if (have or {}).get(k) != want.get(k))
+        have = dict(json.loads(marker.read_text()).get("preset") or {})
+        settings = (set(have) | set(want)) - {"description"}
+        diff = sorted(k for k in settings if have.get(k) != want.get(k))
+        if diff:
             raise ReproduceError(f"{out} holds a reproduction with another preset (fields {diff} differ); "
                                  "use another --out or --overwrite")
     write_text_atomic(marker, json.dumps({"preset": want}, indent=1))

@@ -113,8 +113,11 @@ def test_rerun_resumes_and_a_new_preset_is_refused(toy_run):
     assert sum("trained earlier" in m for m in logs) == 4 and sum("evaluated earlier" in m for m in logs) == 4
     assert [r.trials for r in again.results] == [r.trials for r in rep.results]
     other = dataclasses.replace(TOY, packing_trials_per_base=3)
-    with pytest.raises(ReproduceError, match="another preset"):
+    with pytest.raises(ReproduceError, match=r"another preset \(fields \['packing_trials_per_base'\] differ\)"):
         reproduce("packing", other, out, methods=["mulsa_v"], base=small_scenario(), progress=False)
+    # a reworded description (prose, not a setting) resumes the folder
+    from mulsa_drake.reproduce import _stored_preset_check
+    _stored_preset_check(out, dataclasses.replace(TOY, description="toy budget, reworded"), overwrite=False)
 
 
 def test_several_training_seeds_are_pooled_and_each_kept(toy_run, tmp_path):
