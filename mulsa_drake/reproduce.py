@@ -314,7 +314,7 @@ def _stored_preset_check(out: Path, preset: ReproducePreset, overwrite: bool) ->
     marker = out / "reproduce.json"
     want = json.loads(json.dumps(preset.to_dict()))
     if marker.is_file() and not overwrite:
-        have = dict(json.loads(marker.read_text()).get("preset") or {})
+        have = json.loads(marker.read_text()).get("preset") or {}
         settings = (set(have) | set(want)) - {"description"}
         diff = sorted(k for k in settings if have.get(k) != want.get(k))
         if diff:

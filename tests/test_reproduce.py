@@ -8,7 +8,15 @@ import sys
 import pytest
 
 from mulsa_drake.learning.testing import TINY_MODEL, TINY_WINDOW
-from mulsa_drake.reproduce import PRESETS, MethodResult, ReproduceError, check_findings, format_tables, reproduce
+from mulsa_drake.reproduce import (
+    PRESETS,
+    MethodResult,
+    ReproduceError,
+    _stored_preset_check,
+    check_findings,
+    format_tables,
+    reproduce,
+)
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
 from test_data import small_scenario  # noqa: E402
@@ -116,7 +124,6 @@ def test_rerun_resumes_and_a_new_preset_is_refused(toy_run):
     with pytest.raises(ReproduceError, match=r"another preset \(fields \['packing_trials_per_base'\] differ\)"):
         reproduce("packing", other, out, methods=["mulsa_v"], base=small_scenario(), progress=False)
     # a reworded description (prose, not a setting) resumes the folder
-    from mulsa_drake.reproduce import _stored_preset_check
     _stored_preset_check(out, dataclasses.replace(TOY, description="toy budget, reworded"), overwrite=False)
 
 
